@@ -1,0 +1,439 @@
+"""The Decision Transformer used by every PureDT script, and its tanh-squashed Gaussian policy.
+
+Architecture (paper Table "common hyperparameters"; ODT, Zheng et al. 2022; REFERENCE.md section 2):
+
+- A trajectory window of the last K steps becomes 3K tokens, interleaved (R_1, s_1, a_1, ..., R_K, s_K, a_K).
+  Each kind of token has its own Linear embedding; one LayerNorm follows. No positional embedding
+  (paper appendix: "Following ODT and ODT+TD3, we do not use positional embeddings"); a learned
+  timestep embedding is available as an option, off by default.
+- A GPT-style stack of pre-LN causal blocks: 4 layers, 4 heads, width 512, MLP 4x wide, SiLU,
+  attention through ``F.scaled_dot_product_attention``. Dropout is an argument (0.1 when
+  pretraining, 0 when finetuning: the scripts switch it with ``set_dropout``).
+- The action at step t is read from the *state* token s_t, which the causal mask lets see
+  R_1..R_t, s_1..s_t and a_1..a_{t-1} but not a_t.
+
+Two heads:
+
+- stochastic (ODT, GRPO-DT, PPO-DT): a Gaussian over pre-tanh actions whose log-std is squashed
+  into [-5, 2], followed by tanh. Log-probs of given actions, entropy, per-dimension variance and
+  the KL between two such policies are below as plain functions of (mu, log_std).
+- deterministic (ODT+TD3): tanh(Linear(h)), trained with MSE.
+
+The entropy temperature of ODT's primal-dual entropy constraint (kappa in the paper) is a
+registered parameter ``log_temperature``, so checkpoints save it and ``.to(device)`` moves it; it
+is *not* among ``optim_groups`` (it has its own optimizer in every script).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# ODT bounds log_std to [-5, 2] and clamps actions to +-(1 - 1e-6) before atanh.
+LOG_STD_MIN = -5.0
+LOG_STD_MAX = 2.0
+ACTION_CLAMP = 1.0 - 1e-6
+INIT_STD = 0.02  # GPT-2 weight init
+
+
+@dataclass
+class DTConfig:
+    """Shape of a Decision Transformer. Saved in every checkpoint so a file rebuilds its model alone."""
+
+    state_dim: int
+    act_dim: int
+    hidden_size: int = 512
+    """Embedding width (paper: 512)."""
+    n_layer: int = 4
+    """Transformer blocks (paper: 4)."""
+    n_head: int = 4
+    """Attention heads (paper: 4)."""
+    mlp_ratio: int = 4
+    """MLP width = mlp_ratio * hidden_size (GPT-2's 2048 for width 512)."""
+    dropout: float = 0.1
+    """Dropout on embeddings, attention and residuals (paper: 0.1 pretraining, 0 finetuning)."""
+    max_length: int = 20
+    """Longest context (in steps) the model is used with; only the timestep embedding depends on it."""
+    stochastic: bool = True
+    """True: tanh-Gaussian policy (ODT). False: deterministic tanh(Linear) head (ODT+TD3)."""
+    timestep_embedding: bool = False
+    """Add a learned embedding of the episode timestep to every token (off: paper, ODT)."""
+    max_ep_len: int = 1000
+    """Size of the timestep embedding table."""
+    init_temperature: float = 0.1
+    """Initial entropy temperature (ODT: 0.1; finetuning scripts reset it to the preset's kappa_init)."""
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: DTConfig):
+        super().__init__()
+        assert cfg.hidden_size % cfg.n_head == 0, "hidden_size must be divisible by n_head"
+        self.n_head = cfg.n_head
+        self.qkv = nn.Linear(cfg.hidden_size, 3 * cfg.hidden_size)
+        self.proj = nn.Linear(cfg.hidden_size, cfg.hidden_size)
+        self.dropout = cfg.dropout
+        self.resid_drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, attn_mask: Optional[torch.Tensor]) -> torch.Tensor:
+        B, L, D = x.shape
+        q, k, v = self.qkv(x).split(D, dim=2)
+        # [B, L, D] -> [B, n_head, L, D / n_head]
+        q, k, v = (t.view(B, L, self.n_head, D // self.n_head).transpose(1, 2) for t in (q, k, v))
+        y = F.scaled_dot_product_attention(
+            q,
+            k,
+            v,
+            attn_mask=attn_mask,
+            dropout_p=self.dropout if self.training else 0.0,
+            is_causal=attn_mask is None,
+        )
+        y = y.transpose(1, 2).contiguous().view(B, L, D)
+        return self.resid_drop(self.proj(y))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: x + attn(LN(x)), then x + MLP(LN(x)) with SiLU."""
+
+    def __init__(self, cfg: DTConfig):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(cfg.hidden_size)
+        self.attn = CausalSelfAttention(cfg)
+        self.ln2 = nn.LayerNorm(cfg.hidden_size)
+        self.mlp = nn.Sequential(
+            nn.Linear(cfg.hidden_size, cfg.mlp_ratio * cfg.hidden_size),
+            nn.SiLU(),  # paper: SiLU activation
+            nn.Linear(cfg.mlp_ratio * cfg.hidden_size, cfg.hidden_size),
+            nn.Dropout(cfg.dropout),
+        )
+
+    def forward(self, x: torch.Tensor, attn_mask: Optional[torch.Tensor]) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x), attn_mask)
+        return x + self.mlp(self.ln2(x))
+
+
+class DecisionTransformer(nn.Module):
+    def __init__(self, cfg: DTConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.hidden_size
+        self.embed_return = nn.Linear(1, d)
+        self.embed_state = nn.Linear(cfg.state_dim, d)
+        self.embed_action = nn.Linear(cfg.act_dim, d)
+        self.embed_timestep = nn.Embedding(cfg.max_ep_len, d) if cfg.timestep_embedding else None
+        self.embed_ln = nn.LayerNorm(d)
+        self.embed_drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
+        self.ln_f = nn.LayerNorm(d)
+        # stochastic: mean and log-std of the pre-tanh Gaussian; deterministic: the action itself
+        self.action_head = nn.Linear(d, 2 * cfg.act_dim if cfg.stochastic else cfg.act_dim)
+        self.log_temperature = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)))
+        self.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(module.weight, mean=0.0, std=INIT_STD)
+            if getattr(module, "bias", None) is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.LayerNorm):
+            nn.init.ones_(module.weight)
+            nn.init.zeros_(module.bias)
+
+    @property
+    def temperature(self) -> torch.Tensor:
+        return self.log_temperature.exp()
+
+    def set_dropout(self, p: float) -> None:
+        """Change dropout everywhere (paper: 0.1 in pretraining, disabled in finetuning)."""
+        self.cfg.dropout = p
+        for m in self.modules():
+            if isinstance(m, nn.Dropout):
+                m.p = p
+            elif isinstance(m, CausalSelfAttention):
+                m.dropout = p
+
+    def optim_groups(self, weight_decay: float) -> list[dict]:
+        """Parameter groups: weight decay on Linear weights only; the temperature is excluded."""
+        decay, no_decay = [], []
+        for module_name, module in self.named_modules():
+            for pname, p in module.named_parameters(recurse=False):
+                if pname == "log_temperature":
+                    continue
+                if isinstance(module, nn.Linear) and pname == "weight":
+                    decay.append(p)
+                else:
+                    no_decay.append(p)
+        return [
+            {"params": decay, "weight_decay": weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ]
+
+    def forward(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        returns_to_go: torch.Tensor,
+        timesteps: Optional[torch.Tensor] = None,
+        mask: Optional[torch.Tensor] = None,
+    ):
+        """Run the transformer over a window of K steps.
+
+        states [B, K, state_dim] (normalised), actions [B, K, act_dim], returns_to_go [B, K, 1]
+        (scaled), timesteps [B, K] long (used only with the timestep embedding), mask [B, K] bool
+        (True = real step; left padding is False). Returns (mu, log_std), each [B, K, act_dim],
+        for the stochastic head, or the action [B, K, act_dim] for the deterministic head. Row t
+        is the prediction for a_t from the state token s_t.
+        """
+        B, K, _ = states.shape
+        tok_r = self.embed_return(returns_to_go)
+        tok_s = self.embed_state(states)
+        tok_a = self.embed_action(actions)
+        if self.embed_timestep is not None:
+            if timesteps is None:
+                raise ValueError("timestep_embedding=True needs timesteps")
+            t = self.embed_timestep(timesteps.clamp(0, self.cfg.max_ep_len - 1))
+            tok_r, tok_s, tok_a = tok_r + t, tok_s + t, tok_a + t
+        # [B, K, 3, d] -> [B, 3K, d] interleaved (R_1, s_1, a_1, R_2, ...)
+        x = torch.stack([tok_r, tok_s, tok_a], dim=2).reshape(B, 3 * K, -1)
+        x = self.embed_drop(self.embed_ln(x))
+
+        attn_mask = None
+        if mask is not None and not bool(mask.all()):
+            key_ok = mask.repeat_interleave(3, dim=1)  # [B, 3K]: each step's mask for its 3 tokens
+            causal = torch.ones(3 * K, 3 * K, dtype=torch.bool, device=x.device).tril()
+            eye = torch.eye(3 * K, dtype=torch.bool, device=x.device)
+            # A padded query would attend to nothing (NaN in softmax): let every token see itself.
+            attn_mask = (causal & key_ok[:, None, :]) | eye  # [B, 3K, 3K]
+            attn_mask = attn_mask[:, None]  # [B, 1, 3K, 3K], broadcast over heads
+        for block in self.blocks:
+            x = block(x, attn_mask)
+        h = self.ln_f(x).reshape(B, K, 3, -1)[:, :, 1]  # [B, K, d]: the state tokens
+        out = self.action_head(h)
+        if not self.cfg.stochastic:
+            return torch.tanh(out)
+        mu, log_std = out.chunk(2, dim=-1)
+        # ODT's squash of log_std into [LOG_STD_MIN, LOG_STD_MAX]
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1.0)
+        return mu, log_std
+
+
+# ---------------------------------------------------------------------------------------------
+# The tanh-squashed Gaussian policy, as functions of the head's (mu, log_std) [..., act_dim].
+# Sums run over the action dimension, so each returns one number per step [...].
+# ---------------------------------------------------------------------------------------------
+
+
+def _log_one_minus_tanh_sq(x: torch.Tensor) -> torch.Tensor:
+    """log(1 - tanh(x)^2) = 2 (log 2 - x - softplus(-2x)), stable for large |x| (as TanhTransform)."""
+    return 2.0 * (math.log(2.0) - x - F.softplus(-2.0 * x))
+
+
+def tanh_gaussian_log_prob(mu: torch.Tensor, log_std: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """log pi(a) of a given action in (-1, 1): Normal log-prob at atanh(a) minus the tanh Jacobian.
+
+    The action is clamped to +-(1 - 1e-6) first (ODT), so a saved action of exactly +-1 stays finite.
+    """
+    x = torch.atanh(action.clamp(-ACTION_CLAMP, ACTION_CLAMP))
+    var = torch.exp(2.0 * log_std)
+    normal_lp = -((x - mu) ** 2) / (2.0 * var) - log_std - 0.5 * math.log(2.0 * math.pi)
+    return (normal_lp - _log_one_minus_tanh_sq(x)).sum(-1)
+
+
+def tanh_gaussian_sample(mu: torch.Tensor, log_std: torch.Tensor, generator=None):
+    """A reparameterised sample a = tanh(mu + std * eps) and its log-prob (from the pre-tanh x)."""
+    eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+    x = mu + log_std.exp() * eps
+    normal_lp = -0.5 * eps**2 - log_std - 0.5 * math.log(2.0 * math.pi)
+    log_prob = (normal_lp - _log_one_minus_tanh_sq(x)).sum(-1)
+    return torch.tanh(x), log_prob
+
+
+def tanh_gaussian_mean_action(mu: torch.Tensor) -> torch.Tensor:
+    """The deterministic action used in evaluation: tanh(mu) (ODT's SquashedNormal.mean)."""
+    return torch.tanh(mu)
+
+
+def tanh_gaussian_entropy(mu: torch.Tensor, log_std: torch.Tensor, n_samples: int = 1) -> torch.Tensor:
+    """Monte-Carlo entropy estimate -E[log pi(a)] with reparameterised samples (ODT: 1 sample).
+
+    A tanh-Gaussian has no closed-form entropy. The estimate is differentiable in (mu, log_std).
+    """
+    lps = [tanh_gaussian_sample(mu, log_std)[1] for _ in range(n_samples)]
+    return -torch.stack(lps).mean(0)
+
+
+def action_variance(log_std: torch.Tensor) -> torch.Tensor:
+    """Per-dimension variance sigma^2 of the policy's Gaussian (paper, active sampling)."""
+    return torch.exp(2.0 * log_std)
+
+
+def tanh_gaussian_kl(mu_p, log_std_p, mu_q, log_std_q) -> torch.Tensor:
+    """KL(p || q) between two tanh-Gaussians, exact.
+
+    Both apply the same bijection (tanh) to a diagonal Gaussian, and KL is invariant under a shared
+    invertible map, so it equals the KL of the pre-tanh Gaussians:
+    sum_i log(s_q/s_p) + (s_p^2 + (mu_p - mu_q)^2) / (2 s_q^2) - 1/2.
+    """
+    var_p, var_q = torch.exp(2.0 * log_std_p), torch.exp(2.0 * log_std_q)
+    kl = log_std_q - log_std_p + (var_p + (mu_p - mu_q) ** 2) / (2.0 * var_q) - 0.5
+    return kl.sum(-1)
+
+
+def sequence_log_prob(step_log_probs: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """log pi(tau_sub) = sum over the sub-trajectory's steps of log pi(a_t | ...): [B, L] -> [B].
+
+    Steps with mask False (padding, or after the episode ended) contribute nothing.
+    """
+    if mask is not None:
+        step_log_probs = step_log_probs * mask.to(step_log_probs.dtype)
+    return step_log_probs.sum(-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Batched inference for rollouts: one forward per environment step for all N environments.
+# ---------------------------------------------------------------------------------------------
+
+
+class ContextWindow:
+    """The last c steps of (state, action, RTG, timestep) for N environments, as device tensors.
+
+    A rollout calls ``start`` when an environment begins (or is restored), ``act`` once per step
+    for all environments, and ``push_action``/``push_step`` to roll the window. Rows shorter than c
+    steps are left-padded and masked, exactly as training batches are. The window rows can be read
+    and written as numpy (``get_rows``/``set_rows``) so a snapshot of an environment can carry the
+    context the policy saw there (GRPO-DT restores both).
+    """
+
+    def __init__(self, n: int, context: int, state_dim: int, act_dim: int, device="cpu"):
+        self.n, self.c, self.device = n, context, torch.device(device)
+        self.states = torch.zeros(n, context, state_dim, device=self.device)
+        self.actions = torch.zeros(n, context, act_dim, device=self.device)
+        self.rtg = torch.zeros(n, context, 1, device=self.device)
+        self.timesteps = torch.zeros(n, context, dtype=torch.long, device=self.device)
+        self.mask = torch.zeros(n, context, dtype=torch.bool, device=self.device)
+
+    def start(self, idx, states, rtg, timesteps=0) -> None:
+        """Begin fresh windows for rows idx with their first (normalised) state and scaled RTG."""
+        idx = torch.as_tensor(idx, device=self.device, dtype=torch.long)
+        for buf in (self.states, self.actions, self.rtg, self.timesteps, self.mask):
+            buf[idx] = 0
+        self.states[idx, -1] = torch.as_tensor(states, dtype=torch.float32, device=self.device)
+        self.rtg[idx, -1, 0] = torch.as_tensor(rtg, dtype=torch.float32, device=self.device)
+        self.timesteps[idx, -1] = torch.as_tensor(timesteps, dtype=torch.long, device=self.device)
+        self.mask[idx, -1] = True
+
+    def push_action(self, idx, actions) -> None:
+        """Write the action taken at the newest step of rows idx."""
+        idx = torch.as_tensor(idx, device=self.device, dtype=torch.long)
+        self.actions[idx, -1] = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
+
+    def push_step(self, idx, states, rtg) -> None:
+        """Shift rows idx one step left and append the next (normalised) state and scaled RTG."""
+        idx = torch.as_tensor(idx, device=self.device, dtype=torch.long)
+        for buf in (self.states, self.actions, self.rtg, self.timesteps, self.mask):
+            buf[idx] = torch.roll(buf[idx], shifts=-1, dims=1)
+        self.states[idx, -1] = torch.as_tensor(states, dtype=torch.float32, device=self.device)
+        self.actions[idx, -1] = 0.0
+        self.rtg[idx, -1, 0] = torch.as_tensor(rtg, dtype=torch.float32, device=self.device)
+        self.timesteps[idx, -1] = self.timesteps[idx, -2] + 1
+        self.mask[idx, -1] = True
+
+    def get_rows(self, idx) -> dict:
+        """Numpy copies of rows idx (to store with a snapshot)."""
+        idx = torch.as_tensor(idx, device=self.device, dtype=torch.long)
+        return {k: getattr(self, k)[idx].cpu().numpy() for k in ("states", "actions", "rtg", "timesteps", "mask")}
+
+    def set_rows(self, idx, rows: dict) -> None:
+        """Overwrite rows idx with contexts previously read by ``get_rows``."""
+        idx = torch.as_tensor(idx, device=self.device, dtype=torch.long)
+        for k, v in rows.items():
+            getattr(self, k)[idx] = torch.as_tensor(v, device=self.device)
+
+    @torch.no_grad()
+    def act(self, model: DecisionTransformer, deterministic: bool, amp: bool = False, generator=None):
+        """One forward for all N rows; returns (action [N, act_dim], log_prob [N] or None, mu, log_std).
+
+        Only the newest step's prediction is used. With ``amp`` the forward runs under bf16 autocast
+        and the outputs are cast back to float32 before sampling.
+        """
+        mask = self.mask if not bool(self.mask.all()) else None
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp):
+            out = model(self.states, self.actions, self.rtg, self.timesteps, mask)
+        if not model.cfg.stochastic:
+            return out[:, -1].float(), None, None, None
+        mu, log_std = out[0][:, -1].float(), out[1][:, -1].float()
+        if deterministic:
+            return tanh_gaussian_mean_action(mu), None, mu, log_std
+        action, log_prob = tanh_gaussian_sample(mu, log_std, generator=generator)
+        return action, log_prob, mu, log_std
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints
+# ---------------------------------------------------------------------------------------------
+
+
+def save_checkpoint(path: str, model: DecisionTransformer, **extra) -> None:
+    """Write model config + weights + anything else atomically (a crash never leaves half a file)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    payload = {"model_config": asdict(model.cfg), "model_state": model.state_dict(), **extra}
+    tmp = f"{path}.tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str, device="cpu") -> tuple[DecisionTransformer, dict]:
+    """Rebuild the model from a checkpoint file alone; returns (model, the whole checkpoint dict)."""
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    model = DecisionTransformer(DTConfig(**ckpt["model_config"])).to(device)
+    model.load_state_dict(ckpt["model_state"])
+    return model, ckpt
+
+
+class CheckpointPolicy:
+    """A pretrained DT as a single-environment policy: ``reset()``, then ``act(obs, reward)``.
+
+    Used to generate datasets with a trained policy (``python -m common.datasets --checkpoint``).
+    It conditions on the checkpoint's evaluation RTG and acts with the mean action.
+    """
+
+    def __init__(self, path: str, device="cpu", target_return: Optional[float] = None, deterministic=True):
+        self.model, ckpt = load_checkpoint(path, device)
+        self.model.eval()
+        self.state_mean = np.asarray(ckpt["state_mean"], dtype=np.float32)
+        self.state_std = np.asarray(ckpt["state_std"], dtype=np.float32)
+        self.rtg_scale = float(ckpt["rtg_scale"])
+        self.target_return = float(target_return if target_return is not None else ckpt["eval_rtg"])
+        self.context = int(ckpt.get("eval_context", self.model.cfg.max_length))
+        self.deterministic = deterministic
+        self.window = ContextWindow(1, self.context, self.model.cfg.state_dim, self.model.cfg.act_dim, device)
+        self._started = False
+
+    def reset(self) -> None:
+        self._started = False
+        self._rtg = self.target_return
+
+    def act(self, obs: np.ndarray, reward: float = 0.0) -> np.ndarray:
+        s = (np.asarray(obs, dtype=np.float32) - self.state_mean) / self.state_std
+        if not self._started:
+            self._rtg = self.target_return
+            self.window.start([0], s[None], [self._rtg * self.rtg_scale])
+            self._started = True
+        else:
+            self._rtg -= reward
+            self.window.push_step([0], s[None], [self._rtg * self.rtg_scale])
+        action = self.window.act(self.model, self.deterministic)[0]
+        self.window.push_action([0], action)
+        return action[0].cpu().numpy()
+
+
+def load_policy(checkpoint_path: str, device="cpu") -> CheckpointPolicy:
+    """A checkpoint as a policy object with ``reset()`` and ``act(obs, reward)`` (dataset generation)."""
+    return CheckpointPolicy(checkpoint_path, device)

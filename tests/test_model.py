@@ -1,0 +1,205 @@
+"""The Decision Transformer and its tanh-Gaussian policy, checked against torch.distributions."""
+
+import math
+
+import pytest
+import torch
+from torch.distributions import Normal, TransformedDistribution
+from torch.distributions.transforms import TanhTransform
+
+from common.model import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    ContextWindow,
+    DecisionTransformer,
+    DTConfig,
+    action_variance,
+    load_checkpoint,
+    save_checkpoint,
+    sequence_log_prob,
+    tanh_gaussian_entropy,
+    tanh_gaussian_kl,
+    tanh_gaussian_log_prob,
+    tanh_gaussian_mean_action,
+    tanh_gaussian_sample,
+)
+
+
+def tiny(stochastic=True, **kw):
+    torch.manual_seed(0)
+    cfg = DTConfig(state_dim=5, act_dim=3, hidden_size=32, n_layer=2, n_head=2, dropout=0.0, stochastic=stochastic, **kw)
+    return DecisionTransformer(cfg).eval()
+
+
+def reference(mu, log_std):
+    return TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform(cache_size=1)])
+
+
+def test_log_prob_matches_torch_distributions():
+    g = torch.Generator().manual_seed(1)
+    mu, log_std = torch.randn(64, 3, generator=g), torch.randn(64, 3, generator=g).clamp(-3, 1)
+    a = torch.tanh(torch.randn(64, 3, generator=g) * 1.5)
+    ours = tanh_gaussian_log_prob(mu, log_std, a)
+    ref = reference(mu, log_std).log_prob(a).sum(-1)
+    torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_log_prob_is_finite_at_the_bounds():
+    mu, log_std = torch.zeros(2, 3), torch.zeros(2, 3)
+    a = torch.tensor([[1.0, -1.0, 0.0], [1.0, 1.0, 1.0]])
+    lp = tanh_gaussian_log_prob(mu, log_std, a)
+    assert torch.isfinite(lp).all()
+    # clamped to 1 - 1e-6: x = atanh(1 - 1e-6) ~ 7.25, far in the tail -> very negative
+    assert (lp[1] < -20).item()
+
+
+def test_sample_log_prob_equals_log_prob_of_the_sample():
+    g = torch.Generator().manual_seed(2)
+    mu, log_std = torch.randn(256, 3, generator=g), torch.full((256, 3), -1.0)
+    a, lp = tanh_gaussian_sample(mu, log_std, generator=g)
+    assert a.abs().max() < 1
+    torch.testing.assert_close(lp, tanh_gaussian_log_prob(mu, log_std, a), rtol=1e-3, atol=1e-3)
+
+
+def test_entropy_estimate_matches_reference_entropy():
+    torch.manual_seed(3)
+    mu, log_std = torch.tensor([[0.3, -0.5, 1.0]]), torch.tensor([[-0.5, 0.0, -1.0]])
+    ours = tanh_gaussian_entropy(mu.expand(20000, 3), log_std.expand(20000, 3)).mean()
+    d = reference(mu, log_std)
+    samples = d.sample((20000,))
+    ref = -d.log_prob(samples).sum(-1).mean()
+    assert abs(ours.item() - ref.item()) < 0.05
+    # and it is not the Gaussian's entropy (the tanh Jacobian matters)
+    gauss = Normal(mu, log_std.exp()).entropy().sum()
+    assert abs(ours.item() - gauss.item()) > 0.3
+
+
+def test_kl_matches_gaussian_kl_and_is_zero_on_itself():
+    g = torch.Generator().manual_seed(4)
+    mp, sp, mq, sq = (torch.randn(16, 3, generator=g) * 0.5 for _ in range(4))
+    ours = tanh_gaussian_kl(mp, sp, mq, sq)
+    ref = torch.distributions.kl_divergence(Normal(mp, sp.exp()), Normal(mq, sq.exp())).sum(-1)
+    torch.testing.assert_close(ours, ref)
+    assert torch.allclose(tanh_gaussian_kl(mp, sp, mp, sp), torch.zeros(16), atol=1e-6)
+    # Monte-Carlo check of invariance under tanh: E_p[log p(a) - log q(a)] over tanh samples
+    # (moderate parameters, float64: no saturation of tanh in the samples)
+    mp, sp = torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64), torch.tensor([-0.7, -0.5, -0.9], dtype=torch.float64)
+    mq, sq = torch.tensor([0.0, 0.2, -0.2], dtype=torch.float64), torch.tensor([-0.3, -0.6, -0.4], dtype=torch.float64)
+    p, q = reference(mp, sp), reference(mq, sq)
+    torch.manual_seed(5)
+    a = p.sample((200000,))
+    mc = (p.log_prob(a).sum(-1) - q.log_prob(a).sum(-1)).mean()
+    exact = tanh_gaussian_kl(mp, sp, mq, sq)
+    assert exact.item() > 0.2
+    assert abs(mc.item() - exact.item()) < 0.02
+
+
+def test_sequence_log_prob_is_sum_of_step_log_probs():
+    model = tiny()
+    B, K = 4, 6
+    s, a, r = torch.randn(B, K, 5), torch.tanh(torch.randn(B, K, 3)), torch.randn(B, K, 1)
+    mu, log_std = model(s, a, r)
+    step = tanh_gaussian_log_prob(mu, log_std, a)  # [B, K]
+    assert step.shape == (B, K)
+    seq = sequence_log_prob(step)
+    torch.testing.assert_close(seq, sum(step[:, t] for t in range(K)))
+    m = torch.tensor([[True] * 4 + [False] * 2] * B)
+    torch.testing.assert_close(sequence_log_prob(step, m), step[:, :4].sum(-1))
+
+
+def test_log_std_is_bounded_and_variance_is_exp_two_log_std():
+    model = tiny()
+    with torch.no_grad():
+        model.action_head.bias[3:] = 100.0  # push log_std far up
+    mu, log_std = model(torch.randn(2, 3, 5), torch.zeros(2, 3, 3), torch.zeros(2, 3, 1))
+    assert log_std.max() <= LOG_STD_MAX + 1e-6 and log_std.min() >= LOG_STD_MIN - 1e-6
+    assert torch.allclose(log_std, torch.full_like(log_std, LOG_STD_MAX))
+    torch.testing.assert_close(action_variance(log_std), torch.full_like(log_std, math.exp(2 * LOG_STD_MAX)))
+
+
+def test_action_at_t_does_not_see_action_t_or_later_steps():
+    model = tiny()
+    s, a, r = torch.randn(1, 5, 5), torch.randn(1, 5, 3), torch.randn(1, 5, 1)
+    mu, _ = model(s, a, r)
+    a2, s2 = a.clone(), s.clone()
+    a2[:, 2:] = 9.0  # change a_2 and later
+    s2[:, 3:] = -9.0  # change s_3 and later
+    mu2, _ = model(s2, a2, r)
+    torch.testing.assert_close(mu[:, :3], mu2[:, :3])
+    assert not torch.allclose(mu[:, 3], mu2[:, 3])
+
+
+def test_left_padding_gives_the_same_prediction_as_the_short_window():
+    model = tiny()
+    s, a, r = torch.randn(1, 3, 5), torch.randn(1, 3, 3), torch.randn(1, 3, 1)
+    mu_short, ls_short = model(s, a, r)
+    pad = lambda x: torch.cat([torch.full((1, 2, x.shape[-1]), 7.0), x], 1)  # noqa: E731
+    mask = torch.tensor([[False, False, True, True, True]])
+    mu_pad, ls_pad = model(pad(s), pad(a), pad(r), mask=mask)
+    torch.testing.assert_close(mu_pad[:, 2:], mu_short, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ls_pad[:, 2:], ls_short, rtol=1e-5, atol=1e-5)
+
+
+def test_no_positional_embedding_by_default_and_timestep_option():
+    model = tiny()
+    assert model.embed_timestep is None
+    tmodel = tiny(timestep_embedding=True, max_ep_len=50)
+    s, a, r = torch.randn(1, 2, 5), torch.zeros(1, 2, 3), torch.zeros(1, 2, 1)
+    out1 = tmodel(s, a, r, timesteps=torch.tensor([[0, 1]]))[0]
+    out2 = tmodel(s, a, r, timesteps=torch.tensor([[10, 11]]))[0]
+    assert not torch.allclose(out1, out2)
+
+
+def test_deterministic_head():
+    model = tiny(stochastic=False)
+    out = model(torch.randn(2, 4, 5), torch.zeros(2, 4, 3), torch.zeros(2, 4, 1))
+    assert out.shape == (2, 4, 3) and out.abs().max() < 1
+
+
+def test_temperature_is_a_parameter_outside_the_optimizer_groups():
+    model = tiny(init_temperature=0.2)
+    names = dict(model.named_parameters())
+    assert "log_temperature" in names
+    assert model.temperature.item() == pytest.approx(0.2)
+    grouped = {id(p) for g in model.optim_groups(1e-4) for p in g["params"]}
+    assert id(model.log_temperature) not in grouped
+    assert grouped == {id(p) for n, p in names.items() if n != "log_temperature"}
+    decay = model.optim_groups(1e-4)[0]["params"]
+    assert all(p.dim() == 2 for p in decay)  # only Linear weights decay
+
+
+def test_context_window_matches_a_full_forward():
+    """Rolling the window step by step gives what one forward over the last c steps gives."""
+    model = tiny()
+    c, T = 3, 5
+    s, a, r = torch.randn(2, T, 5), torch.tanh(torch.randn(2, T, 3)), torch.randn(2, T, 1)
+    win = ContextWindow(2, c, 5, 3)
+    win.start([0, 1], s[:, 0], r[:, 0, 0])
+    for t in range(T):
+        _, _, mu, _ = win.act(model, deterministic=True)
+        lo = max(0, t + 1 - c)
+        ref_mu, _ = model(s[:, lo : t + 1], a[:, lo : t + 1], r[:, lo : t + 1])
+        torch.testing.assert_close(mu, ref_mu[:, -1], rtol=1e-5, atol=1e-5)
+        win.push_action([0, 1], a[:, t])
+        if t + 1 < T:
+            win.push_step([0, 1], s[:, t + 1], r[:, t + 1, 0])
+    rows = win.get_rows([1])
+    win2 = ContextWindow(1, c, 5, 3)
+    win2.set_rows([0], rows)
+    torch.testing.assert_close(win2.act(model, True)[2], win.act(model, True)[2][1:])
+
+
+def test_mean_action_is_tanh_mu():
+    mu = torch.tensor([[0.0, 2.0, -30.0]])
+    torch.testing.assert_close(tanh_gaussian_mean_action(mu), torch.tanh(mu))
+
+
+def test_checkpoint_round_trip(tmp_path):
+    model = tiny(init_temperature=0.3)
+    path = str(tmp_path / "ckpt.pt")
+    save_checkpoint(path, model, state_mean=[0.0], note="x")
+    loaded, ckpt = load_checkpoint(path)
+    assert ckpt["note"] == "x"
+    s, a, r = torch.randn(1, 2, 5), torch.zeros(1, 2, 3), torch.zeros(1, 2, 1)
+    torch.testing.assert_close(loaded.eval()(s, a, r)[0], model(s, a, r)[0])
+    assert loaded.temperature.item() == pytest.approx(0.3)
