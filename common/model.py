@@ -337,12 +337,13 @@ class ContextWindow:
     def push_step(self, idx, states, rtg) -> None:
         """Shift rows idx one step left and append the next (normalised) state and scaled RTG."""
         idx = torch.as_tensor(idx, device=self.device, dtype=torch.long)
+        next_t = self.timesteps[idx, -1] + 1
         for buf in (self.states, self.actions, self.rtg, self.timesteps, self.mask):
             buf[idx] = torch.roll(buf[idx], shifts=-1, dims=1)
         self.states[idx, -1] = torch.as_tensor(states, dtype=torch.float32, device=self.device)
         self.actions[idx, -1] = 0.0
         self.rtg[idx, -1, 0] = torch.as_tensor(rtg, dtype=torch.float32, device=self.device)
-        self.timesteps[idx, -1] = self.timesteps[idx, -2] + 1
+        self.timesteps[idx, -1] = next_t
         self.mask[idx, -1] = True
 
     def get_rows(self, idx) -> dict:

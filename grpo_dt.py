@@ -1,0 +1,717 @@
+"""GRPO-DT: online finetuning of a Decision Transformer with GRPO on reset sub-trajectories.
+
+Follows Algorithm 1 ("Online Finetuning Decision Transformers with GRPO") and section 3.2 of
+"Online Finetuning Decision Transformers with Pure RL Gradients" (Luo & Zhu). Each iteration:
+
+  1. roll out N_full full trajectories with the current stochastic policy at g_online into a FIFO
+     replay of 32 trajectories; no hindsight return relabeling (section 3.1);
+  2. sample 16 trajectories with p(tau) proportional to |tau|; in each pick K reset points with
+     probability softmax(mean action variance) (active sampling);
+  3. restore G environments to each reset point (same state, same context, same RTG), roll out
+     L_traj sampled steps then L_eval mean-action steps; the reward is the gamma-discounted sum;
+  4. group-normalise the rewards (Eq. normalization), drop sub-trajectories within Delta_r of the
+     group mean, push the rest into a FIFO of 2048;
+  5. a few policy updates with the sequence-level ratio pi(tau_sub)/pi_old(tau_sub) (Eq.
+     grpo_advantage, no geometric mean), PPO clipping, -beta KL(pi || pi_ref) and an adaptive
+     entropy bonus kappa * H with H >= -dim(A).
+
+The paper's ablations are flags (see Args). Implementation details with where each comes from:
+docs/grpo_dt.md.
+
+    python grpo_dt.py --env-id hopper-medium-v2                # paper settings, needs the D4RL file
+    python grpo_dt.py --env-id hopper-random-v2                # offline: generated data, pretrains first
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import torch_optimizer
+import tyro
+
+from common.datasets import puredt_cache_root
+from common.envs import DatasetError, get_spec
+from common.model import (
+    ContextWindow,
+    DecisionTransformer,
+    action_variance,
+    load_checkpoint,
+    save_checkpoint,
+    tanh_gaussian_entropy,
+    tanh_gaussian_kl,
+    tanh_gaussian_log_prob,
+)
+from common.state import BatchEnv
+
+# The paper's GRPO-DT table (appendix, Table "domain-specific"), one row per dataset name.
+# Columns: n_batch, c_offline, c_online, g_online, L_traj, L_eval, gamma, epsilon, Delta_r, lr, kappa_init.
+_COLUMNS = ("n_batch", "c_offline", "c_online", "g_online", "l_traj", "l_eval", "gamma", "clip_eps", "delta_r",
+            "learning_rate", "kappa_init")  # fmt: skip
+_TABLE = {
+    "hopper-medium-v2":          (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
+    "hopper-medium-replay-v2":   (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
+    "hopper-random-v2":          (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
+    "walker2d-medium-v2":        (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.04),
+    "walker2d-medium-replay-v2": (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.04),
+    "walker2d-random-v2":        (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.20),
+    "ant-medium-v2":             (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.04),
+    "ant-medium-replay-v2":      (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.04),
+    "ant-random-v2":             (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.20),
+    "door-cloned-v1":            (512, 5, 1, 3000, 10, 100, 0.99, 0.3, 0.5, 3e-5, 0.10),
+    "door-human-v1":             (512, 5, 1, 3000, 10, 100, 0.99, 0.3, 0.4, 3e-5, 0.04),
+    "pen-cloned-v1":             (512, 5, 1, 6000, 3, 30, 0.99, 0.3, 0.0, 3e-5, 0.02),
+    "pen-human-v1":              (512, 5, 1, 6000, 3, 30, 0.99, 0.3, 0.0, 3e-5, 0.02),
+    "hammer-cloned-v1":          (512, 5, 5, 4000, 10, 100, 0.99, 0.3, 0.0, 3e-5, 0.05),
+    "hammer-human-v1":           (512, 5, 5, 4000, 10, 100, 0.99, 0.3, 0.8, 3e-5, 0.05),
+    "antmaze-umaze-v2":          (256, 5, 1, 2, 10, 200, 1.0, 0.2, 0.0, 5e-5, 0.05),
+    "antmaze-umaze-diverse-v2":  (256, 1, 5, 2, 10, 200, 1.0, 0.2, 0.0, 5e-5, 0.05),
+}  # fmt: skip
+PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
+# Paper appendix: 1 full trajectory per iteration on MuJoCo and AntMaze, 5 on Adroit.
+N_FULL = {"mujoco": 1, "adroit": 5, "antmaze": 1}
+EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
+ROLLOUT_SEED_STRIDE = 1_000_003
+FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds memory)
+
+
+@dataclass
+class Args:
+    exp_name: str = "grpo_dt"
+    """name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, CUDA is used when available"""
+    track: bool = False
+    """if toggled, the run is also logged to Weights & Biases"""
+    wandb_project_name: str = "puredt"
+    """the wandb project name"""
+    wandb_entity: Optional[str] = None
+    """the wandb entity (team)"""
+    run_dir: Optional[str] = None
+    """where metrics and checkpoints go (default runs/<env-id>__<exp-name>__<seed>)"""
+    save_every: int = 10
+    """write a resumable checkpoint every this many iterations (and at the end)"""
+    resume: bool = False
+    """continue from run_dir's checkpoint (buffers included) if there is one"""
+
+    # Algorithm specific arguments
+    env_id: str = "hopper-medium-v2"
+    """D4RL dataset name; selects the environment and the paper's preset"""
+    pretrained_path: Optional[str] = None
+    """checkpoint of pretrain_dt.py; without one, pretrain_dt.py runs first and its result is cached"""
+    pretrain_flags: str = ""
+    """extra flags for pretrain_dt.py when it runs here, e.g. '--num-updates 300 --hidden-size 128'"""
+    iterations: int = 200
+    """outer iterations T of Algorithm 1 (paper: unspecified; an argument)"""
+    n_full: Optional[int] = None
+    """full trajectories per iteration (preset: 1 MuJoCo/AntMaze, 5 Adroit)"""
+    replay_size: int = 32
+    """full-trajectory FIFO replay, in trajectories (paper: 32)"""
+    n_traj_sample: int = 16
+    """trajectories sampled from the replay per iteration, p proportional to length (paper: 16)"""
+    n_reset_points: int = 4
+    """reset points K per sampled trajectory (paper: 4)"""
+    group_size: int = 8
+    """group size G: environments restored to each reset point (paper: 8)"""
+    sub_buffer_size: int = 2048
+    """sub-trajectory FIFO buffer (paper: 2048)"""
+    n_updates: int = 8
+    """policy optimizer steps per iteration, each on n_batch sub-trajectories (REFERENCE.md: '8 x 256')"""
+    n_batch: Optional[int] = None
+    """sub-trajectories per optimizer step, drawn uniformly from the buffer (preset)"""
+    c_online: Optional[int] = None
+    """context length of online rollouts and updates (preset)"""
+    g_online: Optional[float] = None
+    """initial RTG of online rollouts and evaluation, raw reward units (preset)"""
+    l_traj: Optional[int] = None
+    """sub-trajectory length L_traj, sampled actions, trained on (preset)"""
+    l_eval: Optional[int] = None
+    """extra mean-action steps L_eval that only score the sub-trajectory (preset)"""
+    gamma: Optional[float] = None
+    """discount of the sub-trajectory reward over L_traj + L_eval steps (preset)"""
+    clip_eps: Optional[float] = None
+    """PPO/GRPO clip epsilon (preset)"""
+    delta_r: Optional[float] = None
+    """drop sub-trajectories whose |r - group mean| <= delta_r (preset)"""
+    learning_rate: Optional[float] = None
+    """LAMB learning rate of the policy (preset)"""
+    kappa_init: Optional[float] = None
+    """initial entropy dual variable kappa (preset)"""
+    kappa_lr: float = 1e-4
+    """Adam learning rate of log kappa (ODT's temperature learning rate; paper: unspecified)"""
+    kl_beta: float = 1e-3
+    """KL coefficient beta (paper's common table)"""
+    ref_update_every: int = 4
+    """refresh pi_ref every this many policy updates (paper section 2)"""
+    weight_decay: float = 1e-4
+    """weight decay (paper's common table)"""
+    grad_clip: float = 0.5
+    """gradient-norm clip (paper's common table)"""
+    eval_episodes: int = 10
+    """evaluation episodes after each iteration (mean action, g_online)"""
+    num_workers: int = 0
+    """worker processes for the sub-trajectory environments (0: all in this process)"""
+    bf16: bool = False
+    """bf16 autocast for rollout forwards (old log-probs then come from a bf16 forward)"""
+
+    # Ablations (paper Figs. hindsight-relabel and ablation); defaults are the paper's choices
+    hindsight_relabel: bool = False
+    """ablation: relabel RTG tokens with the achieved return (rolls each sub-trajectory to the episode end)"""
+    full_trajectory: bool = False
+    """ablation: groups of G full trajectories from one initial state instead of sub-trajectories"""
+    inconsistent_states: bool = False
+    """ablation: every member of a group starts from a different reset point"""
+    ratio: Literal["sequence", "token", "geometric"] = "sequence"
+    """importance ratio: sequence (paper), token (standard GRPO), geometric (GSPO's geometric mean)"""
+    reset_sampling: Literal["active", "uniform"] = "active"
+    """reset points: active (softmax of action variance, paper) or uniform"""
+
+    # filled at runtime
+    rtg_scale: float = 0.0
+    """RTG scale, read from the checkpoint"""
+
+
+def resolve(args: Args) -> Args:
+    """Fill every preset field the user left unset (the result is printed and logged)."""
+    spec = get_spec(args.env_id)
+    for key, value in PRESETS[args.env_id].items():
+        if key != "c_offline" and getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.n_full is None:
+        args.n_full = N_FULL[spec.domain]
+    if args.run_dir is None:
+        args.run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}")
+    return args
+
+
+def pretrained_checkpoint(args: Args) -> str:
+    """The checkpoint to finetune: --pretrained-path, or pretrain_dt.py's output, run and cached here."""
+    if args.pretrained_path is not None:
+        if not os.path.exists(args.pretrained_path):
+            raise DatasetError(f"--pretrained-path {args.pretrained_path} does not exist")
+        return args.pretrained_path
+    key = hashlib.sha1(f"{args.env_id} {args.seed} {args.pretrain_flags}".encode()).hexdigest()[:10]
+    run_dir = os.path.join(puredt_cache_root(), "pretrained", f"{args.env_id}__seed{args.seed}__{key}")
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if os.path.exists(path) and torch.load(path, map_location="cpu", weights_only=False).get("finished"):
+        print(f"using cached pretrained checkpoint {path}")
+        return path
+    print(f"no --pretrained-path: pretraining first with pretrain_dt.py (cached in {run_dir})")
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pretrain_dt.py")
+    cmd = [sys.executable, script, "--env-id", args.env_id, "--seed", str(args.seed), "--run-dir", run_dir, "--resume"]
+    cmd += args.pretrain_flags.split() + ([] if args.cuda else ["--no-cuda"])
+    if subprocess.run(cmd).returncode != 0:
+        sys.exit("error: pretraining failed (see its output above)")
+    return path
+
+
+# ALGO LOGIC: the pieces of Algorithm 1, as plain functions
+
+
+def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (normalization): A = (r - group mean) / group std, per group; and the Delta_r filter.
+
+    rewards [n_groups, G] -> (advantages [n_groups, G], keep [n_groups, G] bool). A member is kept
+    when |r - mean| > delta_r (paper appendix: "discard those whose raw rewards are within an
+    additive margin Delta_r of the group-average reward"). The std is the unbiased sample std, as
+    in common GRPO implementations. A group with zero spread gets advantage 0 (no NaN) and, since
+    |r - mean| = 0 <= delta_r, is dropped whole.
+    """
+    mean = rewards.mean(axis=1, keepdims=True)
+    std = rewards.std(axis=1, ddof=1, keepdims=True)
+    centred = rewards - mean
+    adv = np.divide(centred, std, out=np.zeros_like(centred), where=std > 0)
+    keep = np.abs(centred) > delta_r
+    return adv, keep
+
+
+def active_sampling_probs(variance: np.ndarray) -> np.ndarray:
+    """Paper section 3.2: p_h = softmax_h(sigma_h^2), sigma_h^2 = mean over action dims of the variance.
+
+    variance [T, act_dim] -> p [T].
+    """
+    score = variance.mean(axis=1)
+    z = np.exp(score - score.max())  # softmax, shifted for stability
+    return z / z.sum()
+
+
+def importance_ratio(logp_new, logp_old, step_mask, kind: str) -> torch.Tensor:
+    """The importance ratio of each sub-trajectory, from per-step log-probs [B, L] and mask [B, L].
+
+    sequence  (Eq. grpo_advantage): exp(sum_t log pi - sum_t log pi_old)             -> [B]
+    geometric (GSPO's geometric mean): exp(mean_t (log pi - log pi_old))              -> [B]
+    token     (standard GRPO, Eq. originegrpoadv): exp(log pi_t - log pi_old_t)       -> [B, L]
+    """
+    m = step_mask.to(logp_new.dtype)
+    diff = (logp_new - logp_old) * m
+    if kind == "sequence":
+        return torch.exp(diff.sum(-1))
+    if kind == "geometric":
+        return torch.exp(diff.sum(-1) / m.sum(-1).clamp(min=1.0))
+    if kind == "token":
+        return torch.exp(diff)
+    raise ValueError(f"unknown ratio kind {kind}")
+
+
+def clipped_objective(ratio, adv, clip_eps: float, step_mask) -> tuple[torch.Tensor, torch.Tensor]:
+    """PPO's clipped surrogate min(w A, clip(w, 1-eps, 1+eps) A), averaged; and the clip fraction.
+
+    A sequence-level ratio [B] is one term per sub-trajectory. A token-level ratio [B, L] is
+    averaged over each sub-trajectory's valid steps, then over the batch (Eq. originegrpoadv).
+    """
+    if ratio.dim() == 1:
+        surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
+        clipped = ((ratio - 1).abs() > clip_eps).float()
+        return surrogate.mean(), clipped.mean()
+    m = step_mask.to(ratio.dtype)
+    a = adv[:, None]
+    surrogate = torch.minimum(ratio * a, ratio.clamp(1 - clip_eps, 1 + clip_eps) * a)
+    per_traj = (surrogate * m).sum(-1) / m.sum(-1).clamp(min=1.0)
+    clipped = (((ratio - 1).abs() > clip_eps).float() * m).sum() / m.sum()
+    return per_traj.mean(), clipped
+
+
+def discounted_sum(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """sum_t gamma^t r_t along the last axis (rewards after an episode ended are 0)."""
+    return (rewards * gamma ** np.arange(rewards.shape[-1])).sum(-1)
+
+
+def policy_on_windows(model: DecisionTransformer, windows: dict, chunk: int = FORWARD_CHUNK):
+    """(mu, log_std) [N, act_dim] at the newest step of N stored context windows."""
+    mus, log_stds = [], []
+    for i in range(0, len(windows["states"]), chunk):
+        w = {k: v[i : i + chunk] for k, v in windows.items()}
+        mask = None if bool(w["mask"].all()) else w["mask"]
+        mu, log_std = model(w["states"], w["actions"], w["rtg"], w["timesteps"], mask)
+        mus.append(mu[:, -1])
+        log_stds.append(log_std[:, -1])
+    return torch.cat(mus), torch.cat(log_stds)
+
+
+def rollout(model, envs, window, obs, rtg, n_steps, n_sampled, gamma, state_mean, state_std, rtg_scale,
+            bf16=False, record_snapshots=False, until_done=False):  # fmt: skip
+    """Step all environments of ``envs`` together: n_sampled sampled steps, then mean-action steps.
+
+    The window must already hold each environment's context (newest step = current obs, RTG).
+    One batched forward per step for all environments; finished ones are masked out by
+    ``envs.alive``. Runs n_steps steps (or until every environment is done with ``until_done``).
+    Returns a dict of per-step records for the sampled steps (windows, actions, log-probs, step
+    mask, raw RTG tokens; snapshots too with ``record_snapshots``), plus the discounted reward
+    [N], the undiscounted return [N], the raw RTG token after the last step [N] and the env steps.
+    """
+    n = envs.n
+    rec = {"windows": [], "actions": [], "logp": [], "step_mask": [], "rtg": [], "snapshots": [], "obs": []}
+    rewards, env_steps, t = [], 0, 0
+    while envs.alive.any() and (until_done or t < n_steps):
+        alive = np.flatnonzero(envs.alive)
+        sampled = t < n_sampled
+        if sampled:
+            rec["windows"].append(window.get_rows(np.arange(n)))
+            rec["step_mask"].append(envs.alive.copy())
+            rec["rtg"].append(rtg.copy())
+            rec["obs"].append(obs.copy())
+            if record_snapshots:  # {environment index: snapshot} of the state before this step's action
+                rec["snapshots"].append(dict(zip(alive.tolist(), envs.snapshots(alive))))
+        action, logp, _, _ = window.act(model, deterministic=not sampled, amp=bf16)
+        action = action.cpu().numpy()
+        if sampled:
+            rec["actions"].append(action)
+            rec["logp"].append(logp.cpu().numpy())
+        window.push_action(alive, action[alive])
+        was_alive = envs.alive.copy()
+        obs, reward, _, _ = envs.step(action)  # finished environments are not stepped
+        rewards.append(np.where(was_alive, reward, 0.0))
+        env_steps += len(alive)
+        rtg[alive] -= reward[alive]
+        cont = alive[envs.alive[alive]]
+        if len(cont):
+            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
+        t += 1
+    rewards = np.stack(rewards, axis=1) if rewards else np.zeros((n, 0))
+    # the score covers the first n_steps steps even when the rollout went on (hindsight ablation)
+    rec["discounted"] = discounted_sum(rewards[:, :n_steps] if n_steps else rewards, gamma)
+    rec["return"] = rewards.sum(1)
+    rec["final_rtg"] = rtg.copy()
+    rec["env_steps"] = env_steps
+    return rec
+
+
+def collect_full_trajectories(model, env_id, n, seed, g_online, context, state_mean, state_std, rtg_scale, device,
+                              bf16=False) -> tuple[list[dict], int]:  # fmt: skip
+    """Algorithm 1 line 2: n full trajectories with the current stochastic policy at g_online.
+
+    Each trajectory keeps, per step, what a reset needs: the environment snapshot, the context
+    window the policy saw, the raw RTG token used (g_online minus rewards so far) and the action.
+    """
+    envs = BatchEnv(env_id, n)
+    obs = envs.reset(seed)
+    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n, float(g_online))
+    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
+    rec = rollout(model, envs, window, obs, rtg, 0, 10**9, 1.0, state_mean, state_std, rtg_scale, bf16,
+                  record_snapshots=True, until_done=True)  # fmt: skip
+    envs.close()
+    trajectories = []
+    for i in range(n):
+        steps = [t for t, m in enumerate(rec["step_mask"]) if m[i]]
+        trajectories.append(
+            {
+                "windows": {k: np.stack([rec["windows"][t][k][i] for t in steps]) for k in rec["windows"][0]},
+                "snapshots": [rec["snapshots"][t][i] for t in steps],
+                "rtg": np.array([rec["rtg"][t][i] for t in steps]),
+                "actions": np.stack([rec["actions"][t][i] for t in steps]),
+                "obs": np.stack([rec["obs"][t][i] for t in steps]),
+                "return": float(rec["return"][i]),
+                "length": len(steps),
+            }
+        )
+    return trajectories, rec["env_steps"]
+
+
+def stack_windows(rows: list[dict], device) -> dict:
+    """Stack numpy window rows (ContextWindow.get_rows) into device tensors."""
+    return {k: torch.as_tensor(np.stack([r[k] for r in rows]), device=device) for k in rows[0]}
+
+
+@torch.no_grad()
+def choose_reset_points(model, replay, n_traj, k, rng, mode, device) -> list[tuple[int, int]]:
+    """Algorithm 1 lines 3-5: trajectories with p proportional to length, then K reset steps in each.
+
+    Reset steps are drawn i.i.d. from p_h = softmax(sigma_h^2) under the current policy (active
+    sampling), or uniformly. Returns (trajectory index, step) pairs, K consecutive per trajectory.
+    """
+    lengths = np.array([tr["length"] for tr in replay], dtype=np.float64)
+    picked = rng.choice(len(replay), size=n_traj, replace=True, p=lengths / lengths.sum())
+    points = []
+    for j in picked:
+        tr = replay[j]
+        if mode == "active":
+            windows = {key: torch.as_tensor(v, device=device) for key, v in tr["windows"].items()}
+            _, log_std = policy_on_windows(model, windows)
+            p = active_sampling_probs(action_variance(log_std).cpu().numpy())
+        else:
+            p = np.full(tr["length"], 1.0 / tr["length"])
+        points += [(int(j), int(h)) for h in rng.choice(tr["length"], size=k, replace=True, p=p)]
+    return points
+
+
+def generate_groups(model, envs, points, replay, args, state_mean, state_std, device):
+    """Algorithm 1 line 6: G sub-trajectories from each reset point, scored over L_traj + L_eval steps.
+
+    Every member of a group is restored to the same snapshot with the same context window and RTG
+    (the paper's state consistency); with ``inconsistent_states`` each member gets its own point.
+    Returns the sub-trajectory records (one row per environment) and the env steps used.
+    """
+    G = args.group_size
+    if args.inconsistent_states:
+        member_points = points  # already one point per environment
+    else:
+        member_points = [p for p in points for _ in range(G)]  # [n_groups * G], group-major
+    snaps = [replay[j]["snapshots"][h] for j, h in member_points]
+    n = len(member_points)
+    obs = envs.restore(np.arange(n), snaps)
+    window = ContextWindow(n, args.c_online, envs.obs_dim, envs.act_dim, device)
+    rows = [{k: v[h] for k, v in replay[j]["windows"].items()} for j, h in member_points]
+    window.set_rows(np.arange(n), {k: np.stack([r[k] for r in rows]) for k in rows[0]})
+    rtg = np.array([replay[j]["rtg"][h] for j, h in member_points], dtype=np.float64)
+    rec = rollout(model, envs, window, obs, rtg, args.l_traj + args.l_eval, args.l_traj, args.gamma,
+                  state_mean, state_std, args.rtg_scale, args.bf16, until_done=args.hindsight_relabel)  # fmt: skip
+    return rec, rec["env_steps"]
+
+
+def records_to_entries(rec, device) -> dict:
+    """Per-step rollout records -> one buffer entry per environment: windows [n, L, c, ...] etc."""
+    L = len(rec["windows"])
+    windows = {k: torch.as_tensor(np.stack([rec["windows"][t][k] for t in range(L)], axis=1), device=device)
+               for k in rec["windows"][0]}  # fmt: skip
+    return {
+        **{f"w_{k}": v for k, v in windows.items()},  # [n, L, c, ...] the context at each step
+        "actions": torch.as_tensor(np.stack(rec["actions"], axis=1), device=device),  # [n, L, act_dim]
+        "old_logp": torch.as_tensor(np.stack(rec["logp"], axis=1), device=device),  # [n, L]
+        "step_mask": torch.as_tensor(np.stack(rec["step_mask"], axis=1), device=device),  # [n, L]
+    }
+
+
+def step_log_probs(model, entries: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """log pi(a_t | context_t) [B, L] for stored sub-trajectories, with the policy's (mu, log_std)."""
+    B, L = entries["step_mask"].shape
+    windows = {k[2:]: v.flatten(0, 1) for k, v in entries.items() if k.startswith("w_")}  # [B*L, c, ...]
+    mu, log_std = policy_on_windows(model, windows)
+    mu, log_std = mu.view(B, L, -1), log_std.view(B, L, -1)
+    return tanh_gaussian_log_prob(mu, log_std, entries["actions"]), mu, log_std
+
+
+def append_fifo(buffer: Optional[dict], new: dict, capacity: int) -> dict:
+    """FIFO of dict-of-tensors: append rows, keep the newest ``capacity``."""
+    if buffer is None:
+        return {k: v[-capacity:] for k, v in new.items()}
+    return {k: torch.cat([buffer[k], new[k]])[-capacity:] for k in buffer}
+
+
+@torch.no_grad()
+def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device, bf16):
+    """n_episodes in parallel with the mean action at target_return; returns (returns, lengths)."""
+    model.eval()
+    envs = BatchEnv(env_id, n_episodes)
+    obs = envs.reset(seed)
+    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n_episodes, float(target_return))
+    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
+    rec = rollout(model, envs, window, obs, rtg, 0, 0, 1.0, state_mean, state_std, rtg_scale, bf16, until_done=True)
+    envs.close()
+    return rec["return"], rec["env_steps"]
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        args = resolve(args)
+        spec = get_spec(args.env_id)
+        ckpt_file = pretrained_checkpoint(args)
+    except DatasetError as e:
+        sys.exit(f"error: {e}")
+
+    # TRY NOT TO MODIFY: seeding, device, run directory
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    rng = np.random.default_rng(args.seed)
+    os.makedirs(args.run_dir, exist_ok=True)
+    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
+    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+
+    # ALGO LOGIC: the pretrained policy, its fixed state statistics, optimizers
+    model, pre = load_checkpoint(ckpt_file, device)
+    if pre["dataset"] != args.env_id:
+        sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
+    state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
+    state_std = np.asarray(pre["state_std"], dtype=np.float32)
+    args.rtg_scale = float(pre["rtg_scale"])
+    model.set_dropout(0.0)  # paper: dropout disabled in finetuning
+    with torch.no_grad():
+        model.log_temperature.fill_(np.log(args.kappa_init))  # kappa starts at the preset's kappa_init
+    optimizer = torch_optimizer.Lamb(model.optim_groups(args.weight_decay), lr=args.learning_rate, eps=1e-8)
+    kappa_optimizer = torch.optim.Adam([model.log_temperature], lr=args.kappa_lr)
+    ref_model = copy.deepcopy(model).requires_grad_(False)  # pi_ref, refreshed every ref_update_every updates
+    target_entropy = -float(spec.act_dim)  # rho = -dim(A)
+    print("resolved config:", json.dumps(asdict(args)))
+    print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
+
+    replay: list[dict] = []  # FIFO of full trajectories
+    sub_buffer: Optional[dict] = None  # FIFO of sub-trajectories
+    start_iter, env_steps, n_policy_updates = 0, 0, 0
+
+    # TRY NOT TO MODIFY: resume (buffers, optimizers, RNG and counters included)
+    if args.resume and os.path.exists(run_ckpt):
+        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+        model.load_state_dict(ck["model_state"])
+        ref_model.load_state_dict(ck["ref_model_state"])
+        optimizer.load_state_dict(ck["optimizer"])
+        kappa_optimizer.load_state_dict(ck["kappa_optimizer"])
+        replay, sub_buffer = ck["replay"], ck["sub_buffer"]
+        start_iter, env_steps, n_policy_updates = ck["iteration"], ck["env_steps"], ck["n_policy_updates"]
+        rng.bit_generator.state = ck["numpy_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        print(f"resumed from {run_ckpt} at iteration {start_iter}")
+        if os.path.exists(metrics_path):
+            with open(metrics_path) as f:
+                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
+            with open(metrics_path, "w") as f:
+                f.writelines(kept)
+    elif os.path.exists(metrics_path):
+        os.remove(metrics_path)
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
+                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
+
+    def log(row: dict) -> None:
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if args.track:
+            wandb.log(row, step=row["iteration"])
+
+    def save(iteration: int) -> None:
+        save_checkpoint(
+            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+            eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
+            dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, args=asdict(args),
+            iteration=iteration, env_steps=env_steps, n_policy_updates=n_policy_updates,
+            ref_model_state=ref_model.state_dict(), optimizer=optimizer.state_dict(),
+            kappa_optimizer=kappa_optimizer.state_dict(), replay=replay, sub_buffer=sub_buffer,
+            numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+        )  # fmt: skip
+
+    if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
+        returns, _ = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
+                              state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
+        score = float(spec.normalized_score(returns).mean())
+        print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
+        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
+
+    n_sub = args.n_traj_sample * args.n_reset_points * args.group_size
+    sub_envs = BatchEnv(args.env_id, n_sub, num_workers=args.num_workers)
+    for iteration in range(start_iter + 1, args.iterations + 1):
+        times, stats = {}, {}
+
+        # ALGO LOGIC: Algorithm 1 line 2, full trajectories into the FIFO replay (no relabeling)
+        t0 = time.time()
+        model.eval()
+        seed = args.seed * ROLLOUT_SEED_STRIDE + iteration * args.n_full
+        new_trajs, steps = collect_full_trajectories(
+            model, args.env_id, args.n_full, seed, args.g_online, args.c_online, state_mean, state_std,
+            args.rtg_scale, device, args.bf16,
+        )  # fmt: skip
+        replay = (replay + new_trajs)[-args.replay_size :]
+        env_steps += steps
+        times["full_rollouts"] = time.time() - t0
+
+        # ALGO LOGIC: lines 3-8, reset points, groups of sub-trajectories, advantages, sub-buffer
+        t0 = time.time()
+        if args.full_trajectory:
+            # Ablation (Fig. ablation a): groups of G whole episodes from one initial state; the
+            # episode's return is every step's reward. The episodes are cut into L_traj chunks that
+            # share the advantage, so only the credit assignment differs from GRPO-DT.
+            probe = BatchEnv(args.env_id, args.n_traj_sample)
+            probe.reset(args.seed * ROLLOUT_SEED_STRIDE + 500_000 + iteration * args.n_traj_sample)
+            starts = [snap for snap in probe.snapshots() for _ in range(args.group_size)]
+            probe.close()
+            envs = BatchEnv(args.env_id, len(starts))
+            obs = envs.restore(np.arange(len(starts)), starts)
+            window = ContextWindow(len(starts), args.c_online, envs.obs_dim, envs.act_dim, device)
+            rtg = np.full(len(starts), float(args.g_online))
+            window.start(np.arange(len(starts)), (obs - state_mean) / state_std, rtg * args.rtg_scale)
+            rec = rollout(model, envs, window, obs, rtg, 0, 10**9, 1.0, state_mean, state_std, args.rtg_scale,
+                          args.bf16, until_done=True)  # fmt: skip
+            envs.close()
+            group_rewards = rec["return"].reshape(-1, args.group_size)
+            whole = records_to_entries(rec, device)
+            T = whole["step_mask"].shape[1]
+            n_chunks = -(-T // args.l_traj)
+            pad = n_chunks * args.l_traj - T
+            chunks = {}
+            for k, v in whole.items():  # [n, T, ...] -> [n * n_chunks, L_traj, ...]
+                v = torch.cat([v, torch.zeros((v.shape[0], pad, *v.shape[2:]), dtype=v.dtype, device=device)], 1)
+                chunks[k] = v.view(v.shape[0] * n_chunks, args.l_traj, *v.shape[2:])
+            rec_steps = rec["env_steps"]
+            rows_per_member = n_chunks  # env i owns rows i * n_chunks ... (i + 1) * n_chunks - 1
+        else:
+            k_points = args.n_reset_points * (args.group_size if args.inconsistent_states else 1)
+            points = choose_reset_points(model, replay, args.n_traj_sample, k_points, rng, args.reset_sampling, device)
+            if args.inconsistent_states:
+                rng.shuffle(points)  # groups of G members from different reset points
+            rec, rec_steps = generate_groups(model, sub_envs, points, replay, args, state_mean, state_std, device)
+            group_rewards = rec["discounted"].reshape(-1, args.group_size)
+            chunks = records_to_entries(rec, device)
+            rows_per_member = 1
+            if args.hindsight_relabel:
+                # Ablation (Fig. hindsight-relabel): RTG tokens become the achieved return-to-go.
+                # A token is g_online minus rewards so far, so the achieved RTG at step t is
+                # token_t - token_at_episode_end: subtract the final token from every RTG token.
+                shift = torch.as_tensor(rec["final_rtg"] * args.rtg_scale, dtype=torch.float32, device=device)
+                chunks["w_rtg"] = chunks["w_rtg"] - shift.view(-1, 1, 1, 1)
+                with torch.no_grad():  # pi_old(a | s, g_actual): the mismatch section 3.1 describes
+                    chunks["old_logp"] = step_log_probs(model, chunks)[0]
+        env_steps += rec_steps
+        adv, keep = group_advantages(group_rewards, args.delta_r)  # [n_groups, G]
+        adv_rows, keep_rows = np.repeat(adv.reshape(-1), rows_per_member), np.repeat(keep.reshape(-1), rows_per_member)
+        has_step = chunks["step_mask"].any(1).cpu().numpy()
+        keep_idx = torch.as_tensor(np.flatnonzero(keep_rows & has_step), device=device)
+        chunks["advantage"] = torch.as_tensor(adv_rows, dtype=torch.float32, device=device)
+        new_entries = {k: v[keep_idx] for k, v in chunks.items()}
+        if len(keep_idx):
+            sub_buffer = append_fifo(sub_buffer, new_entries, args.sub_buffer_size)
+        times["sub_trajectories"] = time.time() - t0
+        stats.update({
+            "sub/reward_mean": float(group_rewards.mean()), "sub/reward_group_std": float(group_rewards.std(1).mean()),
+            "sub/kept_fraction": float(keep.mean()), "sub/filtered_fraction": 1.0 - float(keep.mean()),
+            "sub/advantage_abs_mean": float(np.abs(adv[keep]).mean()) if keep.any() else 0.0,
+            "sub/buffer_size": 0 if sub_buffer is None else int(sub_buffer["advantage"].shape[0]),
+            "sub/env_steps": int(rec_steps),
+        })  # fmt: skip
+
+        # ALGO LOGIC: line 10, policy updates with the sequence-level ratio (Eq. grpo_advantage)
+        t0 = time.time()
+        model.train()  # dropout is 0, so train() and eval() compute the same function
+        upd = {"ratio_mean": [], "clip_frac": [], "kl": [], "entropy": [], "kappa": [], "loss": []}
+        for _ in range(args.n_updates if sub_buffer is not None else 0):
+            size = sub_buffer["advantage"].shape[0]
+            idx = torch.as_tensor(rng.choice(size, size=min(args.n_batch, size), replace=False), device=device)
+            batch = {k: v[idx] for k, v in sub_buffer.items()}
+            step_mask = batch["step_mask"]
+            m = step_mask.float()
+            logp, mu, log_std = step_log_probs(model, batch)
+            ratio = importance_ratio(logp, batch["old_logp"], step_mask, args.ratio)
+            surrogate, clip_frac = clipped_objective(ratio, batch["advantage"], args.clip_eps, step_mask)
+            with torch.no_grad():
+                _, mu_ref, log_std_ref = step_log_probs(ref_model, batch)
+            kl = (tanh_gaussian_kl(mu, log_std, mu_ref, log_std_ref) * m).sum() / m.sum()  # KL(pi || pi_ref)
+            # H: average policy entropy over each sub-trajectory's steps (section 3.2)
+            entropy = (tanh_gaussian_entropy(mu, log_std) * m).sum() / m.sum()
+            kappa = model.temperature
+            loss = -surrogate + args.kl_beta * kl - kappa.detach() * entropy
+
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            optimizer.step()
+            # dual step: kappa grows while H < rho and shrinks while H > rho
+            kappa_loss = kappa * (entropy - target_entropy).detach()
+            kappa_optimizer.zero_grad(set_to_none=True)
+            kappa_loss.backward()
+            kappa_optimizer.step()
+            n_policy_updates += 1
+            if n_policy_updates % args.ref_update_every == 0:  # slow reference (paper section 2)
+                ref_model.load_state_dict(model.state_dict())
+            for key, val in (("ratio_mean", ratio.mean()), ("clip_frac", clip_frac), ("kl", kl),
+                             ("entropy", entropy), ("kappa", kappa), ("loss", loss)):  # fmt: skip
+                upd[key].append(float(val))
+        stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v})
+        times["updates"] = time.time() - t0
+
+        # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
+        t0 = time.time()
+        returns, eval_steps = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online,
+                                       state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
+                                       device, args.bf16)  # fmt: skip
+        times["eval"] = time.time() - t0
+        score = spec.normalized_score(returns)
+
+        # TRY NOT TO MODIFY: logging and checkpoints
+        row = {"iteration": iteration, "env_steps": env_steps, "eval/normalized_score": float(score.mean()),
+               "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+               "rollout/full_return": float(np.mean([t["return"] for t in new_trajs])),
+               "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
+               **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
+        log(row)
+        print(
+            f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
+            f"env_steps {env_steps}  kept {stats['sub/kept_fraction']:.2f}  "
+            f"ratio {stats.get('train/ratio_mean', float('nan')):.3f}  clip {stats.get('train/clip_frac', 0):.2f}  "
+            f"kl {stats.get('train/kl', 0):.4f}  H {stats.get('train/entropy', float('nan')):.2f}  "
+            f"kappa {stats.get('train/kappa', float('nan')):.3f}  "
+            f"time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
+        )
+        if iteration % args.save_every == 0 or iteration == args.iterations:
+            save(iteration)
+    sub_envs.close()
+    print(f"checkpoint: {run_ckpt}")
+    if args.track:
+        wandb.finish()

@@ -1,0 +1,351 @@
+"""Offline pretraining of the stochastic Decision Transformer (ODT's objective).
+
+The first stage of every method in "Online Finetuning Decision Transformers with Pure RL
+Gradients": a DT is pretrained offline "largely following the standard DT training procedure"
+(paper section 2, "Online finetuning of Decision Transformers") with ODT's objective (Zheng et
+al. 2022, section 3): maximise the log-likelihood of the dataset actions under a tanh-Gaussian
+policy subject to an entropy lower bound H >= -dim(A), relaxed with a learned temperature.
+
+    loss_policy      = -( mean log pi(a | context) + temperature.detach() * H )
+    loss_temperature =  temperature * (H - target_entropy).detach()
+
+Implementation details, with where each comes from: docs/pretrain_dt.md.
+
+Usage:
+    python pretrain_dt.py --env-id hopper-random-v2               # paper settings
+    python pretrain_dt.py --env-id hopper-random-v2 --num-updates 300 --hidden-size 128 \
+        --n-layer 3 --n-head 1 --batch-size 64 --generated-steps 20000   # minutes on a CPU
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+import torch_optimizer
+import tyro
+
+from common.datasets import SegmentBatcher, load_trajectories, state_mean_std
+from common.envs import DatasetError, get_spec
+from common.model import ContextWindow, DecisionTransformer, DTConfig, save_checkpoint, tanh_gaussian_log_prob
+from common.model import tanh_gaussian_entropy
+from common.state import BatchEnv
+
+# Per-dataset values. c_offline and n_batch: the paper's GRPO-DT table (Table "domain-specific");
+# num_updates: ODT's per-environment pretraining lengths (REFERENCE.md section 1, "Decision on
+# pretraining length"); g_online (used as the evaluation RTG) and c_online (evaluation context)
+# from the same table, so the pretrained DT is scored the way finetuning will condition it.
+PRESETS = {
+    **{f"hopper-{q}-v2": dict(context=20, batch_size=256, num_updates=5000, eval_rtg=7200, eval_context=1)
+       for q in ("random", "medium", "medium-replay")},
+    **{f"walker2d-{q}-v2": dict(context=20, batch_size=256, num_updates=10000, eval_rtg=10000, eval_context=1)
+       for q in ("random", "medium", "medium-replay")},
+    **{f"ant-{q}-v2": dict(context=20, batch_size=256, num_updates=5000, eval_rtg=12000, eval_context=1)
+       for q in ("random", "medium", "medium-replay")},
+    **{f"door-{q}-v1": dict(context=5, batch_size=512, num_updates=40000, eval_rtg=3000, eval_context=1)
+       for q in ("human", "cloned")},
+    **{f"pen-{q}-v1": dict(context=5, batch_size=512, num_updates=40000, eval_rtg=6000, eval_context=1)
+       for q in ("human", "cloned")},
+    **{f"hammer-{q}-v1": dict(context=5, batch_size=512, num_updates=40000, eval_rtg=4000, eval_context=5)
+       for q in ("human", "cloned")},
+    "antmaze-umaze-v2": dict(context=5, batch_size=256, num_updates=200000, eval_rtg=2, eval_context=1),
+    "antmaze-umaze-diverse-v2": dict(context=1, batch_size=256, num_updates=200000, eval_rtg=2, eval_context=5),
+}  # fmt: skip
+# RTG scale (REFERENCE.md section 1): rewards are in raw units on MuJoCo and Adroit, 0/1 on AntMaze.
+RTG_SCALE = {"mujoco": 1e-3, "adroit": 1e-3, "antmaze": 1.0}
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes use seeds disjoint from training's
+
+
+@dataclass
+class Args:
+    exp_name: str = "pretrain_dt"
+    """name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, CUDA is used when available"""
+    track: bool = False
+    """if toggled, the run is also logged to Weights & Biases"""
+    wandb_project_name: str = "puredt"
+    """the wandb project name"""
+    wandb_entity: Optional[str] = None
+    """the wandb entity (team)"""
+    run_dir: Optional[str] = None
+    """where metrics and checkpoints go (default runs/<env-id>__<exp-name>__<seed>)"""
+    save_every: int = 1000
+    """write a resumable checkpoint every this many updates"""
+    resume: bool = False
+    """continue from run_dir's checkpoint if there is one"""
+
+    # Algorithm specific arguments
+    env_id: str = "hopper-medium-v2"
+    """D4RL dataset name, e.g. hopper-random-v2, door-human-v1, antmaze-umaze-v2"""
+    dataset_path: Optional[str] = None
+    """a D4RL-format HDF5 file to use instead of looking up the dataset"""
+    minari_download: bool = False
+    """allow downloading the matching Minari dataset (needs network)"""
+    generated_steps: int = 1_000_000
+    """size of the generated stand-in for *-random-* names when no D4RL data is found"""
+    num_updates: Optional[int] = None
+    """number of gradient updates (preset: ODT's, e.g. 5000 on hopper)"""
+    batch_size: Optional[int] = None
+    """segments per batch (preset: n_batch of the paper's table)"""
+    context: Optional[int] = None
+    """context length c_offline (preset: the paper's table)"""
+    learning_rate: float = 1e-4
+    """LAMB learning rate (ODT)"""
+    warmup_steps: int = 10_000
+    """linear learning-rate warmup (ODT: 10k steps, longer than hopper's 5k updates, as in ODT)"""
+    weight_decay: float = 1e-4
+    """weight decay (paper's common table)"""
+    grad_clip: float = 0.5
+    """gradient-norm clip (paper's common table)"""
+    dropout: float = 0.1
+    """dropout in pretraining (paper's common table)"""
+    hidden_size: int = 512
+    """embedding width (paper: 512)"""
+    n_layer: int = 4
+    """transformer layers (paper: 4)"""
+    n_head: int = 4
+    """attention heads (paper: 4)"""
+    timestep_embedding: bool = False
+    """add a timestep embedding (off: paper and ODT use no positional embedding)"""
+    init_temperature: float = 0.1
+    """initial entropy temperature (ODT)"""
+    temperature_lr: float = 1e-4
+    """Adam learning rate of the log-temperature (ODT)"""
+    rtg_scale: Optional[float] = None
+    """RTG scale (preset: 1e-3 MuJoCo and Adroit, 1 AntMaze)"""
+    eval_every: int = 1000
+    """evaluate every this many updates (and at the end)"""
+    eval_episodes: int = 10
+    """episodes per evaluation (mean action)"""
+    eval_rtg: Optional[float] = None
+    """RTG the evaluation conditions on (preset: g_online)"""
+    eval_context: Optional[int] = None
+    """context length at evaluation (preset: c_online)"""
+    log_every: int = 100
+    """print a progress line every this many updates"""
+    bf16: bool = False
+    """bf16 autocast for evaluation forwards"""
+
+    # filled at runtime
+    dataset_source: str = ""
+    """where the data came from (set at runtime)"""
+
+
+def resolve(args: Args) -> Args:
+    """Fill every preset field the user left unset; the result is printed and logged."""
+    spec = get_spec(args.env_id)
+    for key, value in PRESETS[args.env_id].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.rtg_scale is None:
+        args.rtg_scale = RTG_SCALE[spec.domain]
+    if args.run_dir is None:
+        args.run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}")
+    return args
+
+
+@torch.no_grad()
+def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device, bf16):
+    """Run n_episodes in parallel with the mean action, conditioned on target_return.
+
+    Returns (returns [n], lengths [n]). One batched forward per step for all episodes.
+    """
+    model.eval()
+    envs = BatchEnv(env_id, n_episodes)
+    obs = envs.reset(seed)
+    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n_episodes, float(target_return))
+    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
+    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
+    while envs.alive.any():
+        alive = np.flatnonzero(envs.alive)
+        action = window.act(model, deterministic=True, amp=bf16)[0].cpu().numpy()
+        window.push_action(alive, action[alive])
+        obs, reward, _, _ = envs.step(action)
+        returns[alive] += reward[alive]
+        lengths[alive] += 1
+        rtg[alive] -= reward[alive]
+        cont = alive[envs.alive[alive]]
+        if len(cont):
+            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
+    envs.close()
+    return returns, lengths
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        args = resolve(args)
+        spec = get_spec(args.env_id)
+        trajectories, args.dataset_source = load_trajectories(
+            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed
+        )
+    except DatasetError as e:
+        sys.exit(f"error: {e}")
+    print("resolved config:", json.dumps(asdict(args), indent=None))
+
+    # TRY NOT TO MODIFY: seeding, device, logging
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    rng = np.random.default_rng(args.seed)
+    os.makedirs(args.run_dir, exist_ok=True)
+    ckpt_path = os.path.join(args.run_dir, "checkpoint.pt")
+    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+
+    # ALGO LOGIC: data statistics and model
+    state_mean, state_std = state_mean_std(trajectories)  # fixed for the rest of the pipeline (ODT)
+    batcher = SegmentBatcher(trajectories, args.context, args.rtg_scale, state_mean, state_std)
+    n_steps = sum(len(t["rewards"]) for t in trajectories)
+    print(f"dataset {args.env_id}: {len(trajectories)} trajectories, {n_steps} steps, source {args.dataset_source}")
+    cfg = DTConfig(
+        state_dim=spec.obs_dim,
+        act_dim=spec.act_dim,
+        hidden_size=args.hidden_size,
+        n_layer=args.n_layer,
+        n_head=args.n_head,
+        dropout=args.dropout,
+        max_length=args.context,
+        timestep_embedding=args.timestep_embedding,
+        max_ep_len=spec.max_episode_steps,
+        init_temperature=args.init_temperature,
+    )
+    model = DecisionTransformer(cfg).to(device)
+    optimizer = torch_optimizer.Lamb(model.optim_groups(args.weight_decay), lr=args.learning_rate, eps=1e-8)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))
+    temperature_optimizer = torch.optim.Adam([model.log_temperature], lr=args.temperature_lr, betas=(0.9, 0.999))
+    target_entropy = -float(spec.act_dim)  # paper: rho = -dim(A)
+
+    # TRY NOT TO MODIFY: resume from the last checkpoint
+    start_update = 0
+    if args.resume and os.path.exists(ckpt_path):
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        model.load_state_dict(ckpt["model_state"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        temperature_optimizer.load_state_dict(ckpt["temperature_optimizer"])
+        rng.bit_generator.state = ckpt["numpy_rng"]
+        torch.set_rng_state(ckpt["torch_rng"])
+        start_update = ckpt["update"]
+        print(f"resumed from {ckpt_path} at update {start_update}")
+        if os.path.exists(metrics_path):  # drop rows logged after that checkpoint
+            with open(metrics_path) as f:
+                rows = [r for r in f if json.loads(r)["update"] <= start_update]
+            with open(metrics_path, "w") as f:
+                f.writelines(rows)
+    elif os.path.exists(metrics_path):
+        os.remove(metrics_path)
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            config=asdict(args),
+            name=os.path.basename(args.run_dir),
+            id=os.path.basename(args.run_dir).replace("/", "_"),
+            resume="allow",
+            dir=args.run_dir,
+        )
+
+    def log(row: dict) -> None:
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if args.track:
+            wandb.log(row, step=row["update"])
+
+    def save(update: int) -> None:
+        save_checkpoint(
+            ckpt_path,
+            model,
+            state_mean=state_mean,
+            state_std=state_std,
+            rtg_scale=args.rtg_scale,
+            eval_rtg=args.eval_rtg,
+            eval_context=args.eval_context,
+            dataset=args.env_id,
+            dataset_source=args.dataset_source,
+            args=asdict(args),
+            update=update,
+            finished=update >= args.num_updates,
+            optimizer=optimizer.state_dict(),
+            scheduler=scheduler.state_dict(),
+            temperature_optimizer=temperature_optimizer.state_dict(),
+            numpy_rng=rng.bit_generator.state,
+            torch_rng=torch.get_rng_state(),
+        )
+
+    def run_eval(update: int) -> None:
+        t0 = time.time()
+        returns, lengths = evaluate(
+            model, args.env_id, args.eval_episodes, args.eval_rtg, args.eval_context,
+            state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16,
+        )  # fmt: skip
+        score = spec.normalized_score(returns)
+        print(
+            f"eval update {update}: normalized score {score.mean():.2f} +- {score.std():.2f}, "
+            f"return {returns.mean():.1f}, length {lengths.mean():.0f} ({time.time() - t0:.1f}s)"
+        )
+        log({"update": update, "eval/normalized_score": float(score.mean()), "eval/normalized_score_std":
+             float(score.std()), "eval/return": float(returns.mean()), "eval/length": float(lengths.mean())})  # fmt: skip
+
+    # ALGO LOGIC: the pretraining loop
+    t_start = time.time()
+    for update in range(start_update, args.num_updates):
+        model.train()
+        batch = batcher.sample(args.batch_size, rng, device)
+        mask = batch["mask"]  # [B, K] True on real steps; left padding is False
+        mu, log_std = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)
+        m = mask.float()
+        # ODT: mean log-likelihood of the dataset actions and a 1-sample entropy estimate, over real steps
+        log_likelihood = (tanh_gaussian_log_prob(mu, log_std, batch["actions"]) * m).sum() / m.sum()
+        entropy = (tanh_gaussian_entropy(mu, log_std) * m).sum() / m.sum()
+        temperature = model.temperature
+        loss = -(log_likelihood + temperature.detach() * entropy)
+
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        # dual step on the temperature: raise it while H < target, lower it while H > target
+        temperature_loss = temperature * (entropy - target_entropy).detach()
+        temperature_optimizer.zero_grad(set_to_none=True)
+        temperature_loss.backward()
+        temperature_optimizer.step()
+
+        done = update + 1
+        if done % args.log_every == 0 or done == args.num_updates:
+            sps = (done - start_update) / (time.time() - t_start)
+            print(
+                f"update {done}/{args.num_updates}  nll {-log_likelihood.item():.3f}  entropy {entropy.item():.3f}  "
+                f"temperature {temperature.item():.4f}  lr {scheduler.get_last_lr()[0]:.2e}  ({sps:.1f} updates/s)"
+            )
+            log({"update": done, "train/nll": -log_likelihood.item(), "train/entropy": entropy.item(),
+                 "train/temperature": temperature.item(), "train/grad_norm": float(grad_norm),
+                 "train/lr": scheduler.get_last_lr()[0], "time/updates_per_s": sps})  # fmt: skip
+        if done % args.eval_every == 0 and done != args.num_updates:
+            run_eval(done)
+        if done % args.save_every == 0:
+            save(done)
+
+    # TRY NOT TO MODIFY: final evaluation and checkpoint
+    run_eval(args.num_updates)
+    save(args.num_updates)
+    print(f"checkpoint: {ckpt_path}")
+    if args.track:
+        wandb.finish()
