@@ -210,8 +210,6 @@ if __name__ == "__main__":
     # ALGO LOGIC: data statistics and model
     state_mean, state_std = state_mean_std(trajectories)  # fixed for the rest of the pipeline (ODT)
     batcher = SegmentBatcher(trajectories, args.context, args.rtg_scale, state_mean, state_std)
-    n_steps = sum(len(t["rewards"]) for t in trajectories)
-    print(f"dataset {args.env_id}: {len(trajectories)} trajectories, {n_steps} steps, source {args.dataset_source}")
     cfg = DTConfig(
         state_dim=spec.obs_dim,
         act_dim=spec.act_dim,
