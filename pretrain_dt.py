@@ -34,8 +34,14 @@ import tyro
 
 from common.datasets import SegmentBatcher, load_trajectories, state_mean_std
 from common.envs import DatasetError, get_spec
-from common.model import ContextWindow, DecisionTransformer, DTConfig, save_checkpoint, tanh_gaussian_log_prob
-from common.model import tanh_gaussian_entropy
+from common.model import (
+    ContextWindow,
+    DecisionTransformer,
+    DTConfig,
+    save_checkpoint,
+    tanh_gaussian_entropy,
+    tanh_gaussian_log_prob,
+)
 from common.state import BatchEnv
 
 # Per-dataset values. c_offline and n_batch: the paper's GRPO-DT table (Table "domain-specific");
@@ -298,8 +304,9 @@ if __name__ == "__main__":
             f"eval update {update}: normalized score {score.mean():.2f} +- {score.std():.2f}, "
             f"return {returns.mean():.1f}, length {lengths.mean():.0f} ({time.time() - t0:.1f}s)"
         )
-        log({"update": update, "eval/normalized_score": float(score.mean()), "eval/normalized_score_std":
-             float(score.std()), "eval/return": float(returns.mean()), "eval/length": float(lengths.mean())})  # fmt: skip
+        row = {"update": update, "eval/normalized_score": float(score.mean())}
+        row.update({"eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean())})
+        log({**row, "eval/length": float(lengths.mean())})
 
     # ALGO LOGIC: the pretraining loop
     t_start = time.time()

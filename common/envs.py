@@ -15,6 +15,8 @@ environment whose observation layout, action space and episode limit match the D
 
 from __future__ import annotations
 
+import contextlib
+import io
 import warnings
 from dataclasses import dataclass
 from typing import Optional
@@ -22,10 +24,10 @@ from typing import Optional
 import gymnasium as gym
 import numpy as np
 
-with warnings.catch_warnings():
-    # gymnasium-robotics 1.4.2 warns on import that the Adroit dense rewards changed in 1.2.1
-    # (a sign fix, upstream PR 220). It is about reproducing older releases; see REFERENCE.md 3.
-    warnings.simplefilter("ignore")
+with contextlib.redirect_stderr(io.StringIO()):
+    # gymnasium-robotics 1.4.2 prints on import that the Adroit dense rewards changed in 1.2.1
+    # (a sign fix, upstream PR 220). It concerns reproducing older releases (REFERENCE.md section 3),
+    # so it is kept out of every run's output.
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
@@ -85,7 +87,17 @@ def _adroit(family, env_id, obs_dim, act_dim, horizon, lo, hi):
     for quality in ("human", "cloned"):
         name = f"{family}-{quality}-v1"
         out[name] = DatasetSpec(
-            name, family, "adroit", env_id, horizon, obs_dim, act_dim, lo, hi, f"{name}.hdf5", f"D4RL/{family}/{quality}-v2"
+            name,
+            family,
+            "adroit",
+            env_id,
+            horizon,
+            obs_dim,
+            act_dim,
+            lo,
+            hi,
+            f"{name}.hdf5",
+            f"D4RL/{family}/{quality}-v2",
         )
     return out
 
@@ -145,7 +157,11 @@ def make_env(name: str) -> gym.Env:
         kwargs["include_cfrc_ext_in_observation"] = False
     if spec.domain == "antmaze":
         kwargs.update(maze_map=ANTMAZE_UMAZE_MAP, continuing_task=False, reward_type="sparse")
-    env = gym.make(spec.env_id, **kwargs)
+    with warnings.catch_warnings():
+        # AntMaze_UMaze-v4 is the version Minari's D4RL antmaze data was recorded on; gymnasium
+        # warns that v5 exists.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        env = gym.make(spec.env_id, **kwargs)
     if spec.domain == "antmaze":
         box = gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float64)
         env = gym.wrappers.TransformObservation(env, flatten_antmaze_obs, box)

@@ -354,7 +354,7 @@ class BatchEnv:
         return np.concatenate(self._call_all("reset", [(seeds[s],) for s in self._slices]))
 
     def restore(self, indices, snapshots: Sequence[Snapshot]) -> np.ndarray:
-        """Restore environments ``indices`` to ``snapshots`` and mark them alive; returns obs [len(indices), obs_dim]."""
+        """Restore environments ``indices`` to ``snapshots``, mark them alive; returns obs [len(indices), obs_dim]."""
         indices = np.asarray(indices, dtype=np.int64).reshape(-1)
         assert len(indices) == len(snapshots), "one snapshot per index"
         self.alive[indices] = True

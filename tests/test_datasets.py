@@ -292,7 +292,9 @@ def test_generated_random_stand_in_is_made_once_and_reused(tmp_path, monkeypatch
 
 def test_generated_default_cache_dir_from_env(tmp_path):
     _, source = load_trajectories("hopper-random-v2", generated_steps=50)
-    assert source.startswith(f"generated:{tmp_path / 'puredt-cache' / 'generated'}/hopper-random-v2_uniform-random_50steps_seed0")
+    assert source.startswith(
+        f"generated:{tmp_path / 'puredt-cache' / 'generated'}/hopper-random-v2_uniform-random_50steps_seed0"
+    )
 
 
 def test_generate_dataset_is_seeded(tmp_path):

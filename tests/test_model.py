@@ -27,7 +27,9 @@ from common.model import (
 
 def tiny(stochastic=True, **kw):
     torch.manual_seed(0)
-    cfg = DTConfig(state_dim=5, act_dim=3, hidden_size=32, n_layer=2, n_head=2, dropout=0.0, stochastic=stochastic, **kw)
+    cfg = DTConfig(
+        state_dim=5, act_dim=3, hidden_size=32, n_layer=2, n_head=2, dropout=0.0, stochastic=stochastic, **kw
+    )
     return DecisionTransformer(cfg).eval()
 
 
