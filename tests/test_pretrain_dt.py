@@ -1,0 +1,118 @@
+"""pretrain_dt.py end to end: generated data -> checkpoint -> finetuning script; errors; resume."""
+
+import json
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from common.model import load_checkpoint, load_policy
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--hidden-size", "16", "--n-layer", "1", "--n-head", "1", "--batch-size", "8", "--context", "4",
+        "--generated-steps", "600", "--eval-every", "10", "--eval-episodes", "2", "--log-every", "5",
+        "--warmup-steps", "5", "--no-cuda"]  # fmt: skip
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """Keep generated data and cached pretraining out of the user's cache."""
+    env = dict(os.environ, PUREDT_CACHE_DIR=str(tmp_path / "cache"), D4RL_DATASET_DIR=str(tmp_path / "d4rl"))
+    env["MINARI_DATASETS_PATH"] = str(tmp_path / "minari")
+    return env
+
+
+def run(script, args, env):
+    return subprocess.run([sys.executable, os.path.join(ROOT, script), *args], capture_output=True, text=True,
+                          cwd=ROOT, env=env)  # fmt: skip
+
+
+def rows(run_dir):
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [json.loads(r) for r in f]
+
+
+def test_pretrain_checkpoint_holds_everything_and_loads_into_grpo_dt(tmp_path, cache):
+    run_dir = tmp_path / "pre"
+    out = run("pretrain_dt.py", ["--env-id", "hopper-random-v2", "--num-updates", "20", "--run-dir", str(run_dir),
+                                 *TINY], cache)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "generated:" in out.stdout  # the run says where its data came from
+    model, ckpt = load_checkpoint(str(run_dir / "checkpoint.pt"))
+    for key in ("model_config", "state_mean", "state_std", "rtg_scale", "dataset", "dataset_source", "args"):
+        assert key in ckpt, key
+    assert ckpt["dataset"] == "hopper-random-v2" and ckpt["rtg_scale"] == 1e-3 and ckpt["finished"]
+    assert ckpt["model_config"]["hidden_size"] == 16 and ckpt["args"]["context"] == 4
+    assert ckpt["state_std"].min() > 0 and ckpt["state_mean"].shape == (11,)
+    # the temperature is part of the weights and moved from its initial 0.1
+    assert model.temperature.item() != pytest.approx(0.1, abs=1e-7)
+    r = rows(run_dir)
+    assert [x["update"] for x in r if "eval/normalized_score" in x] == [10, 20]
+    assert r[-1]["eval/normalized_score"] == pytest.approx(
+        100 * (r[-1]["eval/return"] + 20.272305) / (3234.3 + 20.272305)
+    )
+    # a checkpoint is a policy for dataset generation, too
+    policy = load_policy(str(run_dir / "checkpoint.pt"))
+    policy.reset()
+    a = policy.act(np.zeros(11), 0.0)
+    assert a.shape == (3,) and np.all(np.abs(a) < 1)
+    # and it finetunes
+    grpo = run("grpo_dt.py", ["--env-id", "hopper-random-v2", "--pretrained-path", str(run_dir / "checkpoint.pt"),
+                              "--iterations", "1", "--n-traj-sample", "1", "--n-reset-points", "1", "--group-size",
+                              "2", "--l-eval", "5", "--n-batch", "2", "--eval-episodes", "1", "--run-dir",
+                              str(tmp_path / "grpo"), "--no-cuda"], cache)  # fmt: skip
+    assert grpo.returncode == 0, grpo.stderr[-3000:]
+    assert rows(tmp_path / "grpo")[-1]["iteration"] == 1
+
+
+def test_resume_continues_where_it_stopped(tmp_path, cache):
+    common = ["--env-id", "hopper-random-v2", *TINY, "--save-every", "10"]
+    assert (
+        run("pretrain_dt.py", [*common, "--num-updates", "20", "--run-dir", str(tmp_path / "a")], cache).returncode == 0
+    )
+    assert (
+        run("pretrain_dt.py", [*common, "--num-updates", "10", "--run-dir", str(tmp_path / "b")], cache).returncode == 0
+    )
+    out = run("pretrain_dt.py", [*common, "--num-updates", "20", "--run-dir", str(tmp_path / "b"), "--resume"], cache)
+    assert "resumed from" in out.stdout and "at update 10" in out.stdout
+    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["model_state"]
+    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model_state"]
+    for k in a:  # same data order and RNG after the resume; float rounding only (MKL, see test_grpo_dt)
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
+    train_a = [x["train/nll"] for x in rows(tmp_path / "a") if "train/nll" in x]
+    train_b = [x["train/nll"] for x in rows(tmp_path / "b") if "train/nll" in x]
+    assert train_a == pytest.approx(train_b, rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env-id", "hopper-expert-v9"], "unknown dataset 'hopper-expert-v9'; known: hopper-random-v2"),
+        (["--env-id", "hopper-medium-v2"], "no data for 'hopper-medium-v2'"),
+        (["--env-id", "hopper-medium-v2", "--dataset-path", "/nonexistent.hdf5"], "not found"),
+    ],
+)
+def test_user_mistakes_give_one_line_and_no_traceback(args, message, cache):
+    out = run("pretrain_dt.py", args, cache)
+    assert out.returncode != 0
+    assert message in out.stderr
+    assert "Traceback" not in out.stderr
+    assert len([line for line in out.stderr.splitlines() if line.startswith("error:")]) == 1
+
+
+def test_malformed_and_mismatched_files(tmp_path, cache):
+    bad = tmp_path / "bad.hdf5"
+    bad.write_text("not hdf5")
+    out = run("pretrain_dt.py", ["--env-id", "hopper-medium-v2", "--dataset-path", str(bad)], cache)
+    assert out.returncode != 0 and "not a readable HDF5 file" in out.stderr and "Traceback" not in out.stderr
+    wrong = tmp_path / "wrong.hdf5"
+    with h5py.File(wrong, "w") as f:  # walker2d-shaped data given for hopper
+        for key, shape in (("observations", (5, 17)), ("actions", (5, 6)), ("rewards", (5,)), ("terminals", (5,)),
+                           ("timeouts", (5,))):  # fmt: skip
+            f[key] = np.zeros(shape)
+    out = run("pretrain_dt.py", ["--env-id", "hopper-medium-v2", "--dataset-path", str(wrong)], cache)
+    assert out.returncode != 0 and "expected [N, 11]" in out.stderr and "Traceback" not in out.stderr
