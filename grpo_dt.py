@@ -285,6 +285,16 @@ def clipped_objective(ratio, adv, clip_eps: float, step_mask) -> tuple[torch.Ten
     return per_traj.mean(), clipped
 
 
+def hindsight_relabel(window_rtg: torch.Tensor, final_rtg: np.ndarray, rtg_scale: float) -> torch.Tensor:
+    """Ablation (section 3.1): replace every RTG token by the return actually achieved from that step.
+
+    A token is (g_online - rewards received so far) * scale, so the achieved return-to-go at step t
+    is token_t - token_after_the_episode_end. window_rtg [n, L, c, 1] (scaled), final_rtg [n] (raw).
+    """
+    shift = torch.as_tensor(final_rtg * rtg_scale, dtype=window_rtg.dtype, device=window_rtg.device)
+    return window_rtg - shift.view(-1, *([1] * (window_rtg.dim() - 1)))
+
+
 def discounted_sum(rewards: np.ndarray, gamma: float) -> np.ndarray:
     """sum_t gamma^t r_t along the last axis (rewards after an episode ended are 0)."""
     return (rewards * gamma ** np.arange(rewards.shape[-1])).sum(-1)
@@ -625,8 +635,7 @@ if __name__ == "__main__":
                 # Ablation (Fig. hindsight-relabel): RTG tokens become the achieved return-to-go.
                 # A token is g_online minus rewards so far, so the achieved RTG at step t is
                 # token_t - token_at_episode_end: subtract the final token from every RTG token.
-                shift = torch.as_tensor(rec["final_rtg"] * args.rtg_scale, dtype=torch.float32, device=device)
-                chunks["w_rtg"] = chunks["w_rtg"] - shift.view(-1, 1, 1, 1)
+                chunks["w_rtg"] = hindsight_relabel(chunks["w_rtg"], rec["final_rtg"], args.rtg_scale)
                 with torch.no_grad():  # pi_old(a | s, g_actual): the mismatch section 3.1 describes
                     chunks["old_logp"] = step_log_probs(model, chunks)[0]
         env_steps += rec_steps

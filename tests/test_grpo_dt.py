@@ -97,6 +97,17 @@ def test_clipping_stops_the_gradient_outside_the_trust_region():
     assert logp2.grad.item() == pytest.approx(math.exp(0.05))
 
 
+def test_hindsight_relabel_gives_the_achieved_return_to_go():
+    # g_online 10, rewards 1, 2, 3 then the episode ends: tokens 10, 9, 7, final token 4
+    rewards = np.array([1.0, 2.0, 3.0])
+    tokens = 10.0 - np.concatenate([[0.0], np.cumsum(rewards)[:-1]])
+    scale = 0.1
+    window_rtg = torch.tensor(tokens * scale, dtype=torch.float32).view(1, 3, 1, 1)
+    relabeled = grpo_dt.hindsight_relabel(window_rtg, np.array([10.0 - rewards.sum()]), scale)
+    achieved = np.array([6.0, 5.0, 3.0])  # sum of rewards from each step to the end
+    np.testing.assert_allclose(relabeled.view(-1).numpy(), achieved * scale, rtol=1e-6)
+
+
 def test_discounted_sum():
     r = np.array([[1.0, 1.0, 1.0, 0.0], [2.0, 0.0, 0.0, 0.0]])
     np.testing.assert_allclose(grpo_dt.discounted_sum(r, 0.5), [1.75, 2.0])
