@@ -406,6 +406,7 @@ class CheckpointPolicy:
     """
 
     def __init__(self, path: str, device="cpu", target_return: Optional[float] = None, deterministic=True):
+        self.name = f"checkpoint:{path}"  # recorded in a generated dataset's metadata
         self.model, ckpt = load_checkpoint(path, device)
         self.model.eval()
         self.state_mean = np.asarray(ckpt["state_mean"], dtype=np.float32)

@@ -60,6 +60,19 @@ def test_pretrain_checkpoint_holds_everything_and_loads_into_grpo_dt(tmp_path, c
     policy.reset()
     a = policy.act(np.zeros(11), 0.0)
     assert a.shape == (3,) and np.all(np.abs(a) < 1)
+    # ... and through the dataset command, in D4RL's layout
+    out_file = tmp_path / "from_policy.hdf5"
+    gen = subprocess.run([sys.executable, "-m", "common.datasets", "--env-id", "hopper-random-v2", "--out",
+                          str(out_file), "--n-steps", "30", "--checkpoint", str(run_dir / "checkpoint.pt")],
+                         capture_output=True, text=True, cwd=ROOT, env=cache)  # fmt: skip
+    assert gen.returncode == 0, gen.stderr[-2000:]
+    with h5py.File(out_file) as f:
+        assert f["observations"].shape == (30, 11) and f["infos/qpos"].shape == (30, 6)
+        assert f.attrs["policy"] != "uniform-random"
+        # the policy is deterministic (mean action), so the first action is the policy's at s_0
+        first_obs, first_action = f["observations"][0], f["actions"][0]
+    policy.reset()
+    np.testing.assert_allclose(policy.act(first_obs, 0.0), first_action, rtol=1e-5, atol=1e-6)
     # and it finetunes
     grpo = run("grpo_dt.py", ["--env-id", "hopper-random-v2", "--pretrained-path", str(run_dir / "checkpoint.pt"),
                               "--iterations", "1", "--n-traj-sample", "1", "--n-reset-points", "1", "--group-size",
