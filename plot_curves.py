@@ -15,15 +15,15 @@ import sys
 from dataclasses import dataclass
 
 import matplotlib
+import tyro
 
 matplotlib.use("Agg")  # files only, no display needed
 import matplotlib.pyplot as plt  # noqa: E402
-import tyro  # noqa: E402
 
 
 @dataclass
 class Args:
-    run_dirs: tuple[str, ...]
+    run_dirs: tyro.conf.Positional[tuple[str, ...]]
     """run directories (each holds a metrics.jsonl)"""
     out: str = "curves.png"
     """the PNG to write"""

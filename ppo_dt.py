@@ -1,0 +1,665 @@
+"""PPO-DT: online finetuning of a Decision Transformer with PPO, GAE and a value network.
+
+Follows Algorithm 2 ("Online Finetuning Decision Transformers with PPO"), section 3.3 ("Adapting
+PPO to DTs") and the appendix "Implementation Details of PPO-DT" of "Online Finetuning Decision
+Transformers with Pure RL Gradients" (Luo & Zhu). Each iteration:
+
+  1. roll out K_PPO full trajectories with the current stochastic policy at g_online into a FIFO
+     replay of 4 * K_PPO trajectories; no hindsight return relabeling (section 3.1): the RTG tokens
+     trained on are the ones the policy saw (g_online minus the rewards received, times rtg_scale);
+  2. GAE (Eq. gae, gamma 0.99, lambda 0.95) for every step of every buffered trajectory with the
+     current MLP value network V(s); value targets A + V;
+  3. a few optimizer steps, each on n_batch trajectories sampled with p(tau) proportional to |tau|,
+     one random sub-trajectory of c_train consecutive steps from each; advantages normalised over
+     the batch; token-level ratio pi/pi_old with PPO clipping (Eq. ppo_policy), -beta KL(pi || pi_ref)
+     and an adaptive entropy bonus kappa * H with H >= -dim(A); the value network regresses the
+     GAE targets on the same states (Eq. ppocriticloss).
+
+Implementation details with where each comes from: docs/ppo_dt.md.
+
+    python ppo_dt.py --env-id hopper-medium-v2                # paper settings, needs the D4RL file
+    python ppo_dt.py --env-id hopper-random-v2                # offline: generated data, pretrains first
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch_optimizer
+import tyro
+
+from common.datasets import puredt_cache_root
+from common.envs import DatasetError, get_spec
+from common.model import (
+    ContextWindow,
+    DecisionTransformer,
+    load_checkpoint,
+    save_checkpoint,
+    tanh_gaussian_entropy,
+    tanh_gaussian_kl,
+    tanh_gaussian_log_prob,
+)
+from common.state import BatchEnv
+
+# The paper's PPO-DT table (appendix, Table "ppo-domain-specific"), one row per dataset name.
+# Columns: n_batch, c_offline, c_online, g_online, K_PPO, lr_policy, lr_value, kappa_init.
+_COLUMNS = ("n_batch", "c_offline", "c_online", "g_online", "k_ppo", "learning_rate", "value_learning_rate",
+            "kappa_init")  # fmt: skip
+_TABLE = {
+    "hopper-medium-v2":          (256, 20, 1, 7200, 8, 5e-5, 1e-3, 0.02),
+    "hopper-medium-replay-v2":   (256, 20, 1, 7200, 8, 5e-5, 1e-3, 0.02),
+    "hopper-random-v2":          (256, 20, 1, 7200, 8, 5e-5, 1e-3, 0.04),
+    "walker2d-medium-v2":        (256, 20, 1, 10000, 8, 5e-5, 1e-3, 0.02),
+    "walker2d-medium-replay-v2": (256, 20, 1, 10000, 8, 5e-5, 1e-3, 0.02),
+    "walker2d-random-v2":        (256, 20, 1, 10000, 8, 5e-5, 1e-3, 0.20),
+    "ant-medium-v2":             (256, 20, 1, 12000, 8, 5e-5, 1e-3, 0.02),
+    "ant-medium-replay-v2":      (256, 20, 1, 12000, 8, 5e-5, 1e-3, 0.02),
+    "ant-random-v2":             (256, 20, 1, 12000, 8, 5e-5, 1e-3, 0.02),
+    "door-cloned-v1":            (512, 5, 1, 3000, 16, 3e-5, 2e-4, 0.002),
+    "door-human-v1":             (512, 5, 1, 3000, 16, 3e-5, 2e-4, 0.002),
+    "pen-cloned-v1":             (512, 5, 1, 6000, 8, 3e-5, 2e-4, 0.04),
+    "pen-human-v1":              (512, 5, 1, 6000, 8, 3e-5, 2e-4, 0.04),
+    "hammer-cloned-v1":          (512, 5, 5, 4000, 16, 3e-5, 2e-4, 0.005),
+    "hammer-human-v1":           (512, 5, 5, 4000, 16, 3e-5, 2e-4, 0.005),
+    "antmaze-umaze-v2":          (256, 5, 1, 2, 8, 5e-5, 1e-3, 0.02),
+    "antmaze-umaze-diverse-v2":  (256, 1, 5, 2, 8, 5e-5, 1e-3, 0.02),
+}  # fmt: skip
+PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
+# Paper's common table: value MLP "embedding dimension 256 for MuJoCo, 512 for others"; appendix:
+# LayerNorm in the value network on Adroit and AntMaze (following ODT+TD3).
+VALUE_HIDDEN = {"mujoco": 256, "adroit": 512, "antmaze": 512}
+VALUE_LAYER_NORM = {"mujoco": False, "adroit": True, "antmaze": True}
+REPLAY_FACTOR = 4  # appendix: "the full-trajectory replay buffer stores 4 times the number ... collected"
+ADV_EPS = 1e-8  # CleanRL's advantage normalisation: (A - mean) / (std + 1e-8)
+EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
+ROLLOUT_SEED_STRIDE = 1_000_003
+FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds memory)
+
+
+@dataclass
+class Args:
+    exp_name: str = "ppo_dt"
+    """name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, CUDA is used when available"""
+    track: bool = False
+    """if toggled, the run is also logged to Weights & Biases"""
+    wandb_project_name: str = "puredt"
+    """the wandb project name"""
+    wandb_entity: Optional[str] = None
+    """the wandb entity (team)"""
+    run_dir: Optional[str] = None
+    """where metrics and checkpoints go (default runs/<env-id>__<exp-name>__<seed>)"""
+    save_every: int = 10
+    """write a resumable checkpoint every this many iterations (and at the end)"""
+    resume: bool = False
+    """continue from run_dir's checkpoint (replay, value net, optimizers, RNG) if there is one"""
+
+    # Algorithm specific arguments
+    env_id: str = "hopper-medium-v2"
+    """D4RL dataset name; selects the environment and the paper's preset"""
+    pretrained_path: Optional[str] = None
+    """checkpoint of pretrain_dt.py; without one, pretrain_dt.py runs first and its result is cached"""
+    pretrain_flags: str = ""
+    """extra flags for pretrain_dt.py when it runs here, e.g. '--num-updates 300 --hidden-size 128'"""
+    iterations: int = 200
+    """outer iterations T of Algorithm 2 (paper: unspecified; an argument)"""
+    k_ppo: Optional[int] = None
+    """full trajectories K_PPO rolled out per iteration (preset)"""
+    replay_size: Optional[int] = None
+    """full-trajectory FIFO replay, in trajectories (paper: 4 * K_PPO)"""
+    n_updates: int = 8
+    """optimizer steps per iteration, each on n_batch sub-trajectories (as GRPO-DT's '8 x 256', REFERENCE.md)"""
+    n_batch: Optional[int] = None
+    """sub-trajectories per optimizer step, trajectories drawn with p proportional to length (preset)"""
+    c_train: Optional[int] = None
+    """consecutive steps per sampled sub-trajectory, L = CL_train of Algorithm 2 (default: the preset's c_offline)"""
+    c_online: Optional[int] = None
+    """context length the policy acts with in rollouts and evaluation; also the context trained on (preset)"""
+    g_online: Optional[float] = None
+    """initial RTG of online rollouts and evaluation, raw reward units (preset)"""
+    gamma: float = 0.99
+    """GAE discount (paper appendix: 0.99 on every environment)"""
+    gae_lambda: float = 0.95
+    """GAE lambda (paper appendix: 0.95 on every environment)"""
+    clip_eps: float = 0.2
+    """PPO clip epsilon (paper appendix: 0.2 on every environment)"""
+    learning_rate: Optional[float] = None
+    """LAMB learning rate of the policy, lr_policy (preset)"""
+    value_learning_rate: Optional[float] = None
+    """AdamW learning rate of the value network, lr_value (preset)"""
+    value_hidden: Optional[int] = None
+    """width of the value MLP's 2 hidden layers (paper: 256 MuJoCo, 512 others)"""
+    value_layer_norm: Optional[bool] = None
+    """LayerNorm in the value MLP (paper: on Adroit and AntMaze)"""
+    value_weight_decay: float = 1e-2
+    """AdamW weight decay of the value network (paper: unspecified; PyTorch's AdamW default)"""
+    kappa_init: Optional[float] = None
+    """initial entropy dual variable kappa (preset)"""
+    kappa_lr: float = 1e-4
+    """Adam learning rate of log kappa (ODT's temperature learning rate; paper: unspecified)"""
+    kl_beta: float = 1e-3
+    """KL coefficient beta (paper's common table)"""
+    ref_update_every: int = 4
+    """refresh pi_ref every this many policy updates (paper section 2)"""
+    weight_decay: float = 1e-4
+    """policy weight decay (paper's common table)"""
+    grad_clip: float = 0.5
+    """gradient-norm clip of the policy and of the value network (paper's common table; CleanRL clips both)"""
+    eval_episodes: int = 10
+    """evaluation episodes after each iteration (mean action, g_online)"""
+    bf16: bool = False
+    """bf16 autocast for rollout forwards (old log-probs then come from a bf16 forward)"""
+
+    # filled at runtime
+    rtg_scale: float = 0.0
+    """RTG scale, read from the checkpoint"""
+
+
+def resolve(args: Args) -> Args:
+    """Fill every preset field the user left unset (the result is printed and logged)."""
+    spec = get_spec(args.env_id)
+    preset = PRESETS[args.env_id]
+    for key, value in preset.items():
+        if key != "c_offline" and getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.c_train is None:
+        # CL_train is the DT's training context; ODT trains online with its offline context (20 on
+        # MuJoCo), so the sub-trajectory length defaults to c_offline. See docs/ppo_dt.md, detail 6.
+        args.c_train = preset["c_offline"]
+    if args.replay_size is None:
+        args.replay_size = REPLAY_FACTOR * args.k_ppo
+    if args.value_hidden is None:
+        args.value_hidden = VALUE_HIDDEN[spec.domain]
+    if args.value_layer_norm is None:
+        args.value_layer_norm = VALUE_LAYER_NORM[spec.domain]
+    if args.run_dir is None:
+        args.run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}")
+    return args
+
+
+def pretrained_checkpoint(args: Args) -> str:
+    """The checkpoint to finetune: --pretrained-path, or pretrain_dt.py's output, run and cached here."""
+    if args.pretrained_path is not None:
+        if not os.path.exists(args.pretrained_path):
+            raise DatasetError(f"--pretrained-path {args.pretrained_path} does not exist")
+        return args.pretrained_path
+    key = hashlib.sha1(f"{args.env_id} {args.seed} {args.pretrain_flags}".encode()).hexdigest()[:10]
+    run_dir = os.path.join(puredt_cache_root(), "pretrained", f"{args.env_id}__seed{args.seed}__{key}")
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if os.path.exists(path) and torch.load(path, map_location="cpu", weights_only=False).get("finished"):
+        print(f"using cached pretrained checkpoint {path}")
+        return path
+    print(f"no --pretrained-path: pretraining first with pretrain_dt.py (cached in {run_dir})")
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pretrain_dt.py")
+    cmd = [sys.executable, script, "--env-id", args.env_id, "--seed", str(args.seed), "--run-dir", run_dir, "--resume"]
+    cmd += args.pretrain_flags.split() + ([] if args.cuda else ["--no-cuda"])
+    if subprocess.run(cmd).returncode != 0:
+        sys.exit("error: pretraining failed (see its output above)")
+    return path
+
+
+# ALGO LOGIC: the pieces of Algorithm 2, as plain functions
+
+
+class ValueNetwork(nn.Module):
+    """V(s) on normalised states: 2 hidden layers, SiLU (paper's common table), optional LayerNorm.
+
+    The LayerNorm is parameter-free and sits after each hidden Linear, as in ODT+TD3's critic
+    (REFERENCE.md section 2), whose practice the paper follows on Adroit and AntMaze.
+    """
+
+    def __init__(self, state_dim: int, hidden: int, layer_norm: bool):
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = state_dim
+        for _ in range(2):
+            layers.append(nn.Linear(width, hidden))
+            if layer_norm:
+                layers.append(nn.LayerNorm(hidden, elementwise_affine=False))
+            layers.append(nn.SiLU())
+            width = hidden
+        layers.append(nn.Linear(width, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        return self.net(states).squeeze(-1)  # [..., state_dim] -> [...]
+
+
+def compute_gae(rewards: np.ndarray, values: np.ndarray, next_value: float, terminated: bool, gamma: float,
+                lam: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Eq. (gae) for one trajectory: A_h = sum_l (gamma lam)^l (r_{h+l} + gamma V(s_{h+l+1}) - V(s_{h+l})).
+
+    rewards [T], values [T] = V(s_0..s_{T-1}); next_value = V(s_T) of the observation after the
+    last step. A trajectory cut by the time limit (truncated) bootstraps from next_value; one that
+    terminated has V = 0 after the terminal step. Returns (advantages [T], value targets A + V [T]).
+    """
+    T = len(rewards)
+    v_next = np.append(values[1:], 0.0 if terminated else next_value)  # V(s_{h+1}) for h = 0..T-1
+    deltas = rewards + gamma * v_next - values
+    adv = np.zeros(T, dtype=np.float64)
+    running = 0.0
+    for h in reversed(range(T)):
+        running = deltas[h] + gamma * lam * running
+        adv[h] = running
+    return adv, adv + values
+
+
+@torch.no_grad()
+def replay_gae(replay: list[dict], value_fn, gamma: float, lam: float) -> list[dict]:
+    """Algorithm 2 line 3: GAE for every step of every buffered trajectory with the current V.
+
+    value_fn maps raw observations [N, obs_dim] (numpy) to values [N] (numpy); all states of the
+    replay (and each trajectory's final next-observation) go through it in one call. Writes
+    ``advantages``, ``targets`` and ``values`` [T] into each trajectory and returns the replay.
+    """
+    obs = np.concatenate([np.concatenate([tr["obs"], tr["final_obs"][None]]) for tr in replay])
+    values = value_fn(obs)
+    start = 0
+    for tr in replay:
+        T = tr["length"]
+        v = values[start : start + T + 1]
+        start += T + 1
+        tr["values"] = v[:T]
+        tr["advantages"], tr["targets"] = compute_gae(tr["rewards"], v[:T], float(v[T]), tr["terminated"], gamma, lam)
+    return replay
+
+
+def sample_sub_trajectories(replay: list[dict], n_batch: int, length: int, rng: np.random.Generator) -> list:
+    """Algorithm 2 lines 4-5: n_batch trajectories with p(tau) = |tau| / sum |tau| (with replacement), and
+    one sub-trajectory of ``length`` consecutive steps from each, its start uniform over the valid
+    starts. Returns (trajectory index, start, stop) triples; a trajectory shorter than ``length`` is
+    taken whole (padded and masked later).
+    """
+    lengths = np.array([tr["length"] for tr in replay], dtype=np.float64)
+    picked = rng.choice(len(replay), size=n_batch, replace=True, p=lengths / lengths.sum())
+    out = []
+    for j in picked:
+        T = replay[j]["length"]
+        start = int(rng.integers(0, max(T - length, 0) + 1))
+        out.append((int(j), start, min(start + length, T)))
+    return out
+
+
+def gather_batch(replay: list[dict], picks: list, length: int, device) -> dict:
+    """Stack the picked sub-trajectories into padded tensors [B, L, ...] with a step mask [B, L]."""
+    B = len(picks)
+    first = replay[picks[0][0]]
+    fields = {k: np.zeros((B, length, *v.shape[1:]), dtype=v.dtype) for k, v in first["windows"].items()}
+    per_step = {k: np.zeros((B, length, *first[k].shape[1:]), dtype=np.float32)
+                for k in ("actions", "logp", "obs", "advantages", "targets")}  # fmt: skip
+    mask = np.zeros((B, length), dtype=bool)
+    for b, (j, start, stop) in enumerate(picks):
+        tr, n = replay[j], stop - start
+        for k in fields:
+            fields[k][b, :n] = tr["windows"][k][start:stop]
+        for k in per_step:
+            per_step[k][b, :n] = tr[k][start:stop]
+        mask[b, :n] = True
+    if not mask.all():  # padded steps get a valid one-step window so their (ignored) forward is finite
+        fields["mask"][~mask, -1] = True
+    batch = {f"w_{k}": torch.as_tensor(v, device=device) for k, v in fields.items()}  # [B, L, c, ...]
+    batch.update({k: torch.as_tensor(v, device=device) for k, v in per_step.items()})
+    batch["step_mask"] = torch.as_tensor(mask, device=device)
+    return batch
+
+
+def normalize_advantages(adv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Algorithm 2 line 5 (CleanRL): (A - mean) / (std + 1e-8) over the batch's valid steps; padding stays 0."""
+    valid = adv[mask]
+    std = valid.std() if valid.numel() > 1 else torch.ones((), dtype=adv.dtype, device=adv.device)
+    out = (adv - valid.mean()) / (std + ADV_EPS)
+    return torch.where(mask, out, torch.zeros_like(out))
+
+
+def ppo_clip_objective(logp_new, logp_old, adv, mask, clip_eps: float):
+    """Eq. (ppo_policy): token-level ratio w = exp(log pi - log pi_old), min(w A, clip(w, 1-eps, 1+eps) A).
+
+    logp_new, logp_old, adv, mask: [B, L]. The surrogate is averaged over each sub-trajectory's valid
+    steps, then over the batch (the 1/(|B| |tau|) of the equation). Returns (objective, ratio [B, L],
+    clip fraction, CleanRL's approx KL mean((w - 1) - log w)).
+    """
+    m = mask.to(logp_new.dtype)
+    log_ratio = (logp_new - logp_old) * m
+    ratio = torch.exp(log_ratio)  # [B, L], 1 on padding
+    surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
+    objective = ((surrogate * m).sum(-1) / m.sum(-1).clamp(min=1.0)).mean()
+    n = m.sum().clamp(min=1.0)
+    with torch.no_grad():
+        clip_frac = (((ratio - 1).abs() > clip_eps).to(m.dtype) * m).sum() / n
+        approx_kl = (((ratio - 1) - log_ratio) * m).sum() / n
+    return objective, ratio, clip_frac, approx_kl
+
+
+def value_loss(pred: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Eq. (ppocriticloss): mean over the sampled states of (V(s_h) - V_target(s_h))^2, V_target = A + V_old."""
+    m = mask.to(pred.dtype)
+    return (((pred - targets) ** 2) * m).sum() / m.sum().clamp(min=1.0)
+
+
+def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
+    """1 - Var(target - pred) / Var(target) (CleanRL's diagnostic; NaN when the targets are constant)."""
+    var = np.var(target)
+    return float("nan") if var == 0 else float(1.0 - np.var(target - pred) / var)
+
+
+def policy_on_windows(model: DecisionTransformer, windows: dict, chunk: int = FORWARD_CHUNK):
+    """(mu, log_std) [N, act_dim] at the newest step of N stored context windows."""
+    mus, log_stds = [], []
+    for i in range(0, len(windows["states"]), chunk):
+        w = {k: v[i : i + chunk] for k, v in windows.items()}
+        mask = None if bool(w["mask"].all()) else w["mask"]
+        mu, log_std = model(w["states"], w["actions"], w["rtg"], w["timesteps"], mask)
+        mus.append(mu[:, -1])
+        log_stds.append(log_std[:, -1])
+    return torch.cat(mus), torch.cat(log_stds)
+
+
+def step_log_probs(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """log pi(a_t | context_t) [B, L] on the stored windows the policy acted with, and (mu, log_std)."""
+    B, L = batch["step_mask"].shape
+    windows = {k[2:]: v.flatten(0, 1) for k, v in batch.items() if k.startswith("w_")}  # [B*L, c, ...]
+    mu, log_std = policy_on_windows(model, windows)
+    mu, log_std = mu.view(B, L, -1), log_std.view(B, L, -1)
+    return tanh_gaussian_log_prob(mu, log_std, batch["actions"]), mu, log_std
+
+
+@torch.no_grad()
+def rollout_trajectories(model, env_id, n, seed, g_online, context, state_mean, state_std, rtg_scale, device,
+                         deterministic=False, bf16=False) -> tuple[list[dict], int]:  # fmt: skip
+    """Algorithm 2 line 2: n full trajectories in parallel (one forward per step for all of them).
+
+    Each trajectory keeps, per step, the context window the policy saw (ContextWindow.get_rows),
+    the action, its log-prob at rollout (pi_old), the reward, the observation and the raw RTG
+    token (g_online minus the rewards so far); plus the observation after the last step and
+    whether the episode terminated or was truncated by the time limit. Returns (trajectories,
+    env steps). With ``deterministic`` (evaluation) the mean action is used and nothing per step is kept.
+    """
+    model.eval()
+    envs = BatchEnv(env_id, n)
+    obs = envs.reset(seed)
+    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n, float(g_online))
+    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
+    keys = ("windows", "actions", "logp", "rewards", "obs", "rtg")
+    steps = [{k: [] for k in keys} for _ in range(n)]
+    trajs: list[Optional[dict]] = [None] * n
+    env_steps = 0
+    while envs.alive.any():
+        alive = np.flatnonzero(envs.alive)
+        rows = None if deterministic else window.get_rows(alive)
+        action, logp, _, _ = window.act(model, deterministic=deterministic, amp=bf16)
+        action = action.cpu().numpy()
+        window.push_action(alive, action[alive])
+        next_obs, reward, terminated, truncated = envs.step(action)  # finished environments are not stepped
+        env_steps += len(alive)
+        for k, i in enumerate(alive):
+            rec = steps[i]
+            rec["rewards"].append(reward[i])
+            if not deterministic:
+                rec["windows"].append({key: v[k] for key, v in rows.items()})
+                rec["actions"].append(action[i])
+                rec["logp"].append(float(logp[i]))
+                rec["obs"].append(obs[i])
+                rec["rtg"].append(rtg[i])
+            if terminated[i] or truncated[i]:
+                trajs[i] = {"final_obs": next_obs[i].copy(), "terminated": bool(terminated[i]),
+                            "truncated": bool(truncated[i] and not terminated[i])}  # fmt: skip
+        rtg[alive] -= reward[alive]
+        obs = np.where(envs.alive[:, None], next_obs, obs)
+        cont = alive[envs.alive[alive]]
+        if len(cont):
+            window.push_step(cont, (next_obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
+    envs.close()
+    for i, rec in enumerate(steps):
+        tr = trajs[i]
+        tr["rewards"] = np.asarray(rec["rewards"], dtype=np.float64)
+        tr["return"], tr["length"] = float(tr["rewards"].sum()), len(rec["rewards"])
+        if not deterministic:
+            tr["windows"] = {k: np.stack([w[k] for w in rec["windows"]]) for k in rec["windows"][0]}  # [T, c, ...]
+            tr["actions"] = np.stack(rec["actions"]).astype(np.float32)  # [T, act_dim]
+            tr["logp"] = np.asarray(rec["logp"], dtype=np.float32)  # [T] log pi_old(a_t | context_t)
+            tr["obs"] = np.stack(rec["obs"])  # [T, obs_dim] raw s_t (before a_t)
+            tr["rtg"] = np.asarray(rec["rtg"])  # [T] raw RTG token, g_online - sum of rewards so far
+    return trajs, env_steps
+
+
+def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
+             bf16) -> np.ndarray:  # fmt: skip
+    """n_episodes in parallel with the mean action at target_return; returns their raw returns."""
+    trajs, _ = rollout_trajectories(model, env_id, n_episodes, seed, target_return, context, state_mean, state_std,
+                                    rtg_scale, device, deterministic=True, bf16=bf16)  # fmt: skip
+    return np.array([t["return"] for t in trajs])
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        args = resolve(args)
+        spec = get_spec(args.env_id)
+        ckpt_file = pretrained_checkpoint(args)
+    except DatasetError as e:
+        sys.exit(f"error: {e}")
+
+    # TRY NOT TO MODIFY: seeding, device, run directory
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    rng = np.random.default_rng(args.seed)
+    os.makedirs(args.run_dir, exist_ok=True)
+    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
+    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+
+    # ALGO LOGIC: the pretrained policy, its fixed state statistics, the value network, optimizers
+    model, pre = load_checkpoint(ckpt_file, device)
+    if pre["dataset"] != args.env_id:
+        sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
+    state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
+    state_std = np.asarray(pre["state_std"], dtype=np.float32)
+    args.rtg_scale = float(pre["rtg_scale"])
+    model.set_dropout(0.0)  # paper: dropout disabled in finetuning
+    with torch.no_grad():
+        model.log_temperature.fill_(np.log(args.kappa_init))  # kappa starts at the preset's kappa_init
+    optimizer = torch_optimizer.Lamb(model.optim_groups(args.weight_decay), lr=args.learning_rate, eps=1e-8)
+    kappa_optimizer = torch.optim.Adam([model.log_temperature], lr=args.kappa_lr)
+    ref_model = copy.deepcopy(model).requires_grad_(False)  # pi_ref, refreshed every ref_update_every updates
+    target_entropy = -float(spec.act_dim)  # rho = -dim(A)
+    value_net = ValueNetwork(spec.obs_dim, args.value_hidden, args.value_layer_norm).to(device)
+    value_optimizer = torch.optim.AdamW(value_net.parameters(), lr=args.value_learning_rate,
+                                        weight_decay=args.value_weight_decay)  # fmt: skip
+    mean_t = torch.as_tensor(state_mean, device=device)
+    std_t = torch.as_tensor(state_std, device=device)
+
+    def value_fn(obs: np.ndarray) -> np.ndarray:
+        """V on raw observations [N, obs_dim], normalised with the dataset's fixed statistics."""
+        s = (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean_t) / std_t
+        return value_net(s).double().cpu().numpy()
+
+    print("resolved config:", json.dumps(asdict(args)))
+    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved preset, next to the metrics
+        json.dump(asdict(args), f, indent=1)
+    print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
+
+    replay: list[dict] = []  # FIFO of full trajectories
+    start_iter, env_steps, n_policy_updates = 0, 0, 0
+
+    # TRY NOT TO MODIFY: resume (replay, value net, optimizers, RNG and counters included)
+    if args.resume and os.path.exists(run_ckpt):
+        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+        model.load_state_dict(ck["model_state"])
+        ref_model.load_state_dict(ck["ref_model_state"])
+        value_net.load_state_dict(ck["value_state"])
+        optimizer.load_state_dict(ck["optimizer"])
+        kappa_optimizer.load_state_dict(ck["kappa_optimizer"])
+        value_optimizer.load_state_dict(ck["value_optimizer"])
+        replay = ck["replay"]
+        start_iter, env_steps, n_policy_updates = ck["iteration"], ck["env_steps"], ck["n_policy_updates"]
+        rng.bit_generator.state = ck["numpy_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        print(f"resumed from {run_ckpt} at iteration {start_iter}")
+        if os.path.exists(metrics_path):
+            with open(metrics_path) as f:
+                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
+            with open(metrics_path, "w") as f:
+                f.writelines(kept)
+    elif os.path.exists(metrics_path):
+        os.remove(metrics_path)
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
+                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
+
+    def log(row: dict) -> None:
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if args.track:
+            wandb.log(row, step=row["iteration"])
+
+    def save(iteration: int) -> None:
+        save_checkpoint(
+            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+            eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
+            dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, args=asdict(args),
+            iteration=iteration, env_steps=env_steps, n_policy_updates=n_policy_updates,
+            ref_model_state=ref_model.state_dict(), value_state=value_net.state_dict(),
+            optimizer=optimizer.state_dict(), kappa_optimizer=kappa_optimizer.state_dict(),
+            value_optimizer=value_optimizer.state_dict(), replay=replay,
+            numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+        )  # fmt: skip
+
+    if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
+        returns = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
+                           state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
+        score = float(spec.normalized_score(returns).mean())
+        print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
+        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
+
+    nan = float("nan")
+    for iteration in range(start_iter + 1, args.iterations + 1):
+        times, stats = {}, {}
+
+        # ALGO LOGIC: Algorithm 2 line 2, K_PPO full trajectories into the FIFO replay (no relabeling)
+        t0 = time.time()
+        seed = args.seed * ROLLOUT_SEED_STRIDE + iteration * args.k_ppo
+        new_trajs, steps = rollout_trajectories(
+            model, args.env_id, args.k_ppo, seed, args.g_online, args.c_online, state_mean, state_std,
+            args.rtg_scale, device, bf16=args.bf16,
+        )  # fmt: skip
+        replay = (replay + new_trajs)[-args.replay_size :]
+        env_steps += steps
+        times["rollouts"] = time.time() - t0
+
+        # ALGO LOGIC: line 3, GAE for every buffered step with the current V (Eq. gae)
+        t0 = time.time()
+        replay_gae(replay, value_fn, args.gamma, args.gae_lambda)
+        all_adv = np.concatenate([tr["advantages"] for tr in replay])
+        all_values = np.concatenate([tr["values"] for tr in replay])
+        all_targets = np.concatenate([tr["targets"] for tr in replay])
+        stats.update({
+            "gae/advantage_mean": float(all_adv.mean()), "gae/advantage_std": float(all_adv.std()),
+            "gae/value_mean": float(all_values.mean()), "gae/target_mean": float(all_targets.mean()),
+            "gae/explained_variance": explained_variance(all_values, all_targets),
+            "replay/trajectories": len(replay), "replay/steps": int(sum(tr["length"] for tr in replay)),
+            "replay/truncated_fraction": float(np.mean([tr["truncated"] for tr in replay])),
+        })  # fmt: skip
+        times["gae"] = time.time() - t0
+
+        # ALGO LOGIC: lines 4-6, sub-trajectory batches; token-level PPO (Eq. ppo_policy) and value (Eq. ppocriticloss)
+        t0 = time.time()
+        model.train()  # dropout is 0, so train() and eval() compute the same function
+        keys = ("ratio_mean", "ratio_max", "clip_frac", "approx_kl", "kl_ref", "entropy", "kappa", "policy_loss",
+                "value_loss", "adv_batch_mean", "adv_batch_std")  # fmt: skip
+        upd = {k: [] for k in keys}
+        for _ in range(args.n_updates):
+            picks = sample_sub_trajectories(replay, args.n_batch, args.c_train, rng)
+            batch = gather_batch(replay, picks, args.c_train, device)
+            step_mask = batch["step_mask"]
+            m = step_mask.float()
+            adv = normalize_advantages(batch["advantages"], step_mask)  # over the batch (CleanRL)
+            logp, mu, log_std = step_log_probs(model, batch)
+            surrogate, ratio, clip_frac, approx_kl = ppo_clip_objective(logp, batch["logp"], adv, step_mask,
+                                                                        args.clip_eps)  # fmt: skip
+            with torch.no_grad():
+                _, mu_ref, log_std_ref = step_log_probs(ref_model, batch)
+            kl = (tanh_gaussian_kl(mu, log_std, mu_ref, log_std_ref) * m).sum() / m.sum()  # KL(pi || pi_ref)
+            entropy = (tanh_gaussian_entropy(mu, log_std) * m).sum() / m.sum()  # H over the sub-trajectory steps
+            kappa = model.temperature
+            loss = -surrogate + args.kl_beta * kl - kappa.detach() * entropy
+
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            optimizer.step()
+            # dual step: kappa grows while H < rho and shrinks while H > rho
+            kappa_loss = kappa * (entropy - target_entropy).detach()
+            kappa_optimizer.zero_grad(set_to_none=True)
+            kappa_loss.backward()
+            kappa_optimizer.step()
+            n_policy_updates += 1
+            if n_policy_updates % args.ref_update_every == 0:  # slow reference (paper section 2)
+                ref_model.load_state_dict(model.state_dict())
+
+            # Eq. (ppocriticloss) on the states of the sampled sub-trajectories, targets A + V from line 3
+            states = (batch["obs"] - mean_t) / std_t  # [B, L, obs_dim]
+            v_loss = value_loss(value_net(states), batch["targets"], step_mask)
+            value_optimizer.zero_grad(set_to_none=True)
+            v_loss.backward()
+            torch.nn.utils.clip_grad_norm_(value_net.parameters(), args.grad_clip)
+            value_optimizer.step()
+
+            raw_adv = batch["advantages"][step_mask]
+            for key, val in (("ratio_mean", ratio[step_mask].mean()), ("ratio_max", ratio[step_mask].max()),
+                             ("clip_frac", clip_frac), ("approx_kl", approx_kl), ("kl_ref", kl),
+                             ("entropy", entropy), ("kappa", kappa), ("policy_loss", loss), ("value_loss", v_loss),
+                             ("adv_batch_mean", raw_adv.mean()), ("adv_batch_std", raw_adv.std())):  # fmt: skip
+                upd[key].append(float(val.detach()))
+        stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v})
+        times["updates"] = time.time() - t0
+
+        # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
+        t0 = time.time()
+        returns = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
+                           state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
+        times["eval"] = time.time() - t0
+        score = spec.normalized_score(returns)
+
+        # TRY NOT TO MODIFY: logging and checkpoints
+        row = {"iteration": iteration, "env_steps": env_steps, "eval/normalized_score": float(score.mean()),
+               "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+               "rollout/return": float(np.mean([t["return"] for t in new_trajs])),
+               "rollout/length": float(np.mean([t["length"] for t in new_trajs])),
+               **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
+        log(row)
+        print(
+            f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
+            f"env_steps {env_steps}  rollout {row['rollout/return']:7.1f}  "
+            f"ratio {stats.get('train/ratio_mean', nan):.3f}  clip {stats.get('train/clip_frac', nan):.2f}  "
+            f"kl {stats.get('train/approx_kl', nan):.4f}  H {stats.get('train/entropy', nan):.2f}  "
+            f"kappa {stats.get('train/kappa', nan):.3f}  vloss {stats.get('train/value_loss', nan):.3f}  "
+            f"ev {stats['gae/explained_variance']:.2f}  "
+            f"time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
+        )
+        if iteration % args.save_every == 0 or iteration == args.iterations:
+            save(iteration)
+    print(f"checkpoint: {run_ckpt}")
+    if args.track:
+        wandb.finish()

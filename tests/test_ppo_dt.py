@@ -1,0 +1,301 @@
+"""PPO-DT's pieces (ppo_dt.py) with values that can fail, and a resumable end-to-end run."""
+
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import ppo_dt
+from common.model import DecisionTransformer, DTConfig, save_checkpoint
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+torch.set_num_threads(1)  # tiny models: on a shared 2-core CPU extra threads only contend
+
+
+# ---- GAE (Eq. gae) ------------------------------------------------------------------------------
+
+
+def test_gae_hand_computed_terminated_does_not_bootstrap():
+    r, v = np.array([1.0, 2.0, 3.0]), np.array([0.5, 1.0, 1.5])
+    g, lam = 0.9, 0.5
+    adv, target = ppo_dt.compute_gae(r, v, next_value=100.0, terminated=True, gamma=g, lam=lam)
+    # deltas: 1 + .9*1 - .5 = 1.4;  2 + .9*1.5 - 1 = 2.35;  3 + .9*0 - 1.5 = 1.5 (V = 0 after the terminal)
+    a2 = 1.5
+    a1 = 2.35 + g * lam * a2  # 3.025
+    a0 = 1.4 + g * lam * a1  # 2.76125
+    np.testing.assert_allclose(adv, [a0, a1, a2])
+    np.testing.assert_allclose(target, adv + v)  # value target = A + V
+
+
+def test_gae_hand_computed_truncated_bootstraps_from_the_next_value():
+    r, v = np.array([1.0, 2.0, 3.0]), np.array([0.5, 1.0, 1.5])
+    g, lam = 0.9, 0.5
+    adv, target = ppo_dt.compute_gae(r, v, next_value=10.0, terminated=False, gamma=g, lam=lam)
+    a2 = 3 + g * 10.0 - 1.5  # 10.5: the time limit cut the episode, V(s_T) = 10 stands in for the rest
+    a1 = 2.35 + g * lam * a2
+    a0 = 1.4 + g * lam * a1
+    np.testing.assert_allclose(adv, [a0, a1, a2])
+    np.testing.assert_allclose(target, [a0 + 0.5, a1 + 1.0, a2 + 1.5])
+
+
+def test_gae_lambda_one_is_the_discounted_return_minus_v():
+    r, v = np.array([1.0, 1.0, 1.0, 1.0]), np.array([0.3, -0.2, 0.7, 0.1])
+    adv, target = ppo_dt.compute_gae(r, v, 0.0, True, gamma=0.5, lam=1.0)
+    returns = np.array([1 + 0.5 + 0.25 + 0.125, 1 + 0.5 + 0.25, 1.5, 1.0])
+    np.testing.assert_allclose(target, returns)
+    np.testing.assert_allclose(adv, returns - v)
+
+
+def test_replay_gae_uses_each_trajectorys_final_observation():
+    def traj(obs0, rewards, terminated):
+        T = len(rewards)
+        obs = np.arange(T, dtype=np.float64)[:, None] + obs0  # V(s) = s[0] below
+        return {"obs": obs, "final_obs": np.array([obs0 + T]), "rewards": np.asarray(rewards, float),
+                "terminated": terminated, "length": T}  # fmt: skip
+
+    replay = [traj(0.0, [1.0, 1.0], True), traj(5.0, [0.0, 2.0, 1.0], False)]
+    ppo_dt.replay_gae(replay, lambda o: o[:, 0].astype(np.float64), gamma=0.9, lam=0.8)
+    for tr, next_v in zip(replay, [2.0, 8.0]):
+        exp_adv, exp_t = ppo_dt.compute_gae(tr["rewards"], tr["obs"][:, 0], next_v, tr["terminated"], 0.9, 0.8)
+        np.testing.assert_allclose(tr["advantages"], exp_adv)
+        np.testing.assert_allclose(tr["targets"], exp_t)
+        np.testing.assert_allclose(tr["values"], tr["obs"][:, 0])
+    # the truncated trajectory's last advantage bootstraps from V(final_obs) = 8
+    assert replay[1]["advantages"][-1] == pytest.approx(1.0 + 0.9 * 8.0 - 7.0)
+    assert replay[0]["advantages"][-1] == pytest.approx(1.0 - 1.0)
+
+
+# ---- advantage normalisation, ratio, clipping, value loss -----------------------------------------
+
+
+def test_batch_advantage_normalisation_ignores_padding():
+    adv = torch.tensor([[1.0, 2.0, 99.0], [3.0, 6.0, -50.0]])
+    mask = torch.tensor([[True, True, False], [True, True, False]])
+    out = ppo_dt.normalize_advantages(adv, mask)
+    valid = torch.tensor([1.0, 2.0, 3.0, 6.0])
+    expected = (valid - 3.0) / (valid.std() + 1e-8)  # unbiased std, as torch / CleanRL
+    torch.testing.assert_close(out[mask], expected)
+    assert out[~mask].abs().sum().item() == 0.0
+    assert out[mask].mean().item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_token_level_ratio_and_clipping():
+    logp_new = torch.tensor([[math.log(1.5), math.log(1.1), 5.0], [math.log(0.5), math.log(0.7), 0.0]])
+    logp_old = torch.zeros(2, 3)
+    adv = torch.tensor([[1.0, -1.0, 7.0], [1.0, -1.0, 0.0]])
+    mask = torch.tensor([[True, True, False], [True, True, True]])
+    obj, ratio, clip_frac, approx_kl = ppo_dt.ppo_clip_objective(logp_new, logp_old, adv, mask, 0.2)
+    torch.testing.assert_close(ratio, torch.tensor([[1.5, 1.1, 1.0], [0.5, 0.7, 1.0]]))  # padding -> ratio 1
+    # per step min(w A, clip(w) A): row 0: 1.2, -1.1; row 1: 0.5, -0.8, 0 -> per-row means, then batch mean
+    assert obj.item() == pytest.approx(((1.2 - 1.1) / 2 + (0.5 - 0.8 + 0.0) / 3) / 2)
+    assert clip_frac.item() == pytest.approx(3 / 5)  # 1.5, 0.5, 0.7 of the 5 valid steps
+    w = torch.tensor([1.5, 1.1, 0.5, 0.7, 1.0])
+    assert approx_kl.item() == pytest.approx(((w - 1) - w.log()).mean().item(), rel=1e-5)
+
+
+def test_clipping_stops_the_gradient_outside_the_trust_region():
+    one = torch.ones(1, 1, dtype=torch.bool)
+    logp = torch.tensor([[0.5]], requires_grad=True)  # ratio e^0.5 = 1.65 > 1.2 with A > 0: clipped
+    ppo_dt.ppo_clip_objective(logp, torch.zeros(1, 1), torch.tensor([[1.0]]), one, 0.2)[0].backward()
+    assert logp.grad.abs().item() == 0.0
+    logp_neg = torch.tensor([[-0.5]], requires_grad=True)  # ratio 0.61 < 0.8 with A < 0: clipped
+    ppo_dt.ppo_clip_objective(logp_neg, torch.zeros(1, 1), torch.tensor([[-1.0]]), one, 0.2)[0].backward()
+    assert logp_neg.grad.abs().item() == 0.0
+    logp_in = torch.tensor([[0.05]], requires_grad=True)  # inside: d(w A)/d logp = w A
+    ppo_dt.ppo_clip_objective(logp_in, torch.zeros(1, 1), torch.tensor([[2.0]]), one, 0.2)[0].backward()
+    assert logp_in.grad.item() == pytest.approx(2.0 * math.exp(0.05))
+    # the pessimistic side is not clipped: ratio 0.61 with A > 0 keeps its gradient
+    logp_low = torch.tensor([[-0.5]], requires_grad=True)
+    ppo_dt.ppo_clip_objective(logp_low, torch.zeros(1, 1), torch.tensor([[1.0]]), one, 0.2)[0].backward()
+    assert logp_low.grad.item() == pytest.approx(math.exp(-0.5))
+
+
+def test_value_loss_regresses_the_gae_target():
+    r, v = np.array([1.0, 0.0, 2.0]), np.array([0.2, 0.4, 0.1])
+    _, target = ppo_dt.compute_gae(r, v, 0.0, True, 0.99, 0.95)
+    pred = torch.tensor([[0.0, 1.0, 2.0, 123.0]])
+    tgt = torch.tensor([[*target, -7.0]], dtype=torch.float32)
+    mask = torch.tensor([[True, True, True, False]])
+    loss = ppo_dt.value_loss(pred, tgt, mask)
+    assert loss.item() == pytest.approx(float(np.mean((np.array([0.0, 1.0, 2.0]) - target) ** 2)), rel=1e-6)
+    # at the target the loss is zero
+    assert ppo_dt.value_loss(tgt, tgt, mask).item() == 0.0
+
+
+def test_explained_variance():
+    y = np.array([1.0, 2.0, 3.0, 4.0])
+    assert ppo_dt.explained_variance(y, y) == 1.0
+    assert ppo_dt.explained_variance(np.full(4, y.mean()), y) == pytest.approx(0.0)
+
+
+# ---- presets -----------------------------------------------------------------------------------
+
+
+def test_presets_match_the_papers_table():
+    with open(os.path.join(ROOT, "..", "shared", "paper", "ppo_dt_hyperparameters.csv")) as f:
+        rows = {r["dataset"]: r for r in csv.DictReader(f)}
+    assert set(rows) == set(ppo_dt.PRESETS)
+    names = {"n_batch": "n_batch", "c_offline": "c_offline", "c_online": "c_online", "g_online": "g_online",
+             "k_ppo": "K_ppo", "learning_rate": "lr_policy", "value_learning_rate": "lr_value",
+             "kappa_init": "kappa_initial"}  # fmt: skip
+    for name, preset in ppo_dt.PRESETS.items():
+        assert set(preset) == set(names)
+        for ours, theirs in names.items():
+            assert float(preset[ours]) == pytest.approx(float(rows[name][theirs])), (name, ours)
+
+
+def test_preset_is_applied_and_explicit_flags_win():
+    args = ppo_dt.resolve(ppo_dt.Args(env_id="door-human-v1", g_online=123.0))
+    assert (args.n_batch, args.c_online, args.g_online, args.k_ppo) == (512, 1, 123.0, 16)
+    assert (args.learning_rate, args.value_learning_rate, args.kappa_init) == (3e-5, 2e-4, 0.002)
+    assert args.replay_size == 64 and args.c_train == 5  # 4 * K_PPO; c_train defaults to c_offline
+    assert args.value_hidden == 512 and args.value_layer_norm is True
+    mj = ppo_dt.resolve(ppo_dt.Args(env_id="hopper-random-v2", c_train=7, value_layer_norm=True))
+    assert (mj.k_ppo, mj.replay_size, mj.c_train, mj.kappa_init, mj.value_hidden) == (8, 32, 7, 0.04, 256)
+    assert mj.value_layer_norm is True and (mj.gamma, mj.gae_lambda, mj.clip_eps) == (0.99, 0.95, 0.2)
+
+
+def test_value_network_shape_and_layer_norm():
+    net = ppo_dt.ValueNetwork(11, 32, layer_norm=True)
+    assert net(torch.zeros(4, 5, 11)).shape == (4, 5)
+    linears = [m for m in net.net if isinstance(m, torch.nn.Linear)]
+    assert [lin.out_features for lin in linears] == [32, 32, 1]  # 2 hidden layers
+    assert sum(isinstance(m, torch.nn.LayerNorm) for m in net.net) == 2
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in ppo_dt.ValueNetwork(11, 32, False).net)
+
+
+# ---- rollouts, sub-trajectory sampling, stored windows ---------------------------------------------
+
+
+def tiny_model(state_dim=11, act_dim=3, seed=0, context=2):
+    torch.manual_seed(seed)
+    cfg = DTConfig(state_dim, act_dim, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=context)
+    return DecisionTransformer(cfg).eval()
+
+
+def collect(model, n=3, context=2):
+    mean, std = np.zeros(11, np.float32), np.ones(11, np.float32)
+    torch.manual_seed(1)
+    trajs, steps = ppo_dt.rollout_trajectories(model, "hopper-random-v2", n, 123, 3600.0, context, mean, std, 1e-3,
+                                               "cpu")  # fmt: skip
+    return trajs, steps
+
+
+def test_rollouts_store_rtg_tokens_flags_and_context():
+    trajs, steps = collect(tiny_model())
+    assert steps == sum(t["length"] for t in trajs) and len(trajs) == 3
+    for t in trajs:
+        T = t["length"]
+        assert t["windows"]["states"].shape == (T, 2, 11) and t["actions"].shape == (T, 3)
+        # no relabeling: the token is g_online minus the rewards received so far
+        np.testing.assert_allclose(t["rtg"], 3600.0 - np.concatenate([[0.0], np.cumsum(t["rewards"])[:-1]]))
+        np.testing.assert_allclose(t["windows"]["rtg"][:, -1, 0], t["rtg"] * 1e-3, rtol=1e-6)
+        np.testing.assert_allclose(t["windows"]["states"][:, -1], t["obs"], rtol=1e-6)
+        # the previous step's action is in the window at the next step (context 2)
+        np.testing.assert_allclose(t["windows"]["actions"][1:, 0], t["actions"][:-1], rtol=1e-6)
+        assert t["terminated"] != t["truncated"] and t["terminated"]  # a random tiny policy falls quickly
+        assert t["return"] == pytest.approx(t["rewards"].sum())
+        assert not np.array_equal(t["final_obs"], t["obs"][-1])
+
+
+def test_stored_windows_reproduce_the_rollout_log_probs():
+    """The token-level ratio pi/pi_old starts at exactly 1 on the stored windows."""
+    model = tiny_model()
+    trajs, _ = collect(model)
+    for tr in trajs:
+        tr["advantages"] = tr["targets"] = np.zeros(tr["length"])
+    picks = [(j, 0, min(5, trajs[j]["length"])) for j in range(3)]
+    batch = ppo_dt.gather_batch(trajs, picks, 5, "cpu")
+    with torch.no_grad():
+        logp, _, _ = ppo_dt.step_log_probs(model, batch)
+    m = batch["step_mask"]
+    torch.testing.assert_close(logp[m], batch["logp"][m], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(batch["obs"][0, 0], torch.as_tensor(trajs[0]["obs"][0], dtype=torch.float32))
+
+
+def test_sub_trajectory_sampling_is_proportional_to_length_and_contiguous():
+    replay = [{"length": n} for n in (10, 30, 60, 3)]
+    rng = np.random.default_rng(0)
+    picks = ppo_dt.sample_sub_trajectories(replay, 100_000, 5, rng)
+    counts = np.bincount([j for j, _, _ in picks], minlength=4) / len(picks)
+    np.testing.assert_allclose(counts, np.array([10, 30, 60, 3]) / 103, atol=0.006)
+    for j, start, stop in picks:
+        T = replay[j]["length"]
+        assert 0 <= start and stop <= T and stop - start == min(5, T)
+    starts = [s for j, s, _ in picks if j == 0]
+    assert set(starts) == set(range(6))  # every valid start of a 10-step trajectory occurs
+
+
+def test_gather_batch_pads_short_sub_trajectories():
+    model = tiny_model()
+    trajs, _ = collect(model, n=1)
+    tr = trajs[0]
+    tr["advantages"], tr["targets"] = np.arange(tr["length"], dtype=float), np.ones(tr["length"])
+    L = tr["length"] + 3
+    batch = ppo_dt.gather_batch(trajs, [(0, 0, tr["length"])], L, "cpu")
+    assert batch["step_mask"].sum().item() == tr["length"] and not batch["step_mask"][0, -1]
+    with torch.no_grad():
+        logp, _, _ = ppo_dt.step_log_probs(model, batch)
+    assert torch.isfinite(logp).all()
+
+
+# ---- end to end: runs, resumes with the same numbers ---------------------------------------------------
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    cfg = DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.1, max_length=5, init_temperature=0.1)
+    path = str(tmp_path / "pre.pt")
+    save_checkpoint(path, DecisionTransformer(cfg), state_mean=np.zeros(11, np.float32),
+                    state_std=np.ones(11, np.float32), rtg_scale=1e-3, eval_rtg=3600, eval_context=1,
+                    dataset="hopper-random-v2", dataset_source="test", finished=True)  # fmt: skip
+    return path
+
+
+SMALL = ["--env-id", "hopper-random-v2", "--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2",
+         "--eval-episodes", "2", "--value-hidden", "16", "--c-online", "2", "--no-cuda"]  # fmt: skip
+
+
+def run_ppo(extra, run_dir):
+    cmd = [sys.executable, os.path.join(ROOT, "ppo_dt.py"), *SMALL, "--run-dir", str(run_dir), *extra]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # tiny matmuls: threads only contend on a shared CPU
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [json.loads(r) for r in f], out.stdout
+
+
+def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path):
+    full, stdout = run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "3"], tmp_path / "full")
+    assert [r["iteration"] for r in full] == [0, 1, 2, 3]
+    assert 0 < full[1]["env_steps"] < full[2]["env_steps"] < full[3]["env_steps"]
+    last = full[3]
+    for key in ("train/ratio_mean", "train/clip_frac", "train/approx_kl", "train/entropy", "train/kappa",
+                "train/value_loss", "gae/explained_variance", "rollout/return", "time/updates"):  # fmt: skip
+        assert key in last, key
+    assert math.isfinite(last["train/value_loss"]) and last["replay/trajectories"] == 6  # 3 x K_PPO, FIFO of 8
+    assert "iter 3/3" in stdout and '"c_train": 5' in stdout
+    with open(tmp_path / "full" / "config.json") as f:
+        config = json.load(f)
+    assert (config["k_ppo"], config["replay_size"], config["kappa_init"], config["rtg_scale"]) == (2, 8, 0.04, 1e-3)
+    ck = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)
+    assert ck["iteration"] == 3 and len(ck["replay"]) == 6 and "value_state" in ck
+    # interrupted after 2 iterations (checkpoint every iteration), then resumed to 3
+    run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "2", "--save-every", "1"], tmp_path / "part")
+    resumed, _ = run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "3", "--resume"], tmp_path / "part")
+    assert [r["iteration"] for r in resumed] == [0, 1, 2, 3]
+    # Rollouts continue exactly; the weights agree to float rounding only, because MKL's matmul
+    # results depend on memory alignment, which differs between the two processes.
+    for a, b in zip(full, resumed):
+        assert a["env_steps"] == b["env_steps"]
+        assert a.get("rollout/return") == b.get("rollout/return")
+        assert a["eval/normalized_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-5)
+        if "train/value_loss" in a:
+            assert a["train/value_loss"] == pytest.approx(b["train/value_loss"], rel=1e-4)
