@@ -1,0 +1,746 @@
+"""Q-guided GRPO-DT: online finetuning of a Decision Transformer with GRPO, scored by a TD3 critic.
+
+Follows section 3.3.1 ("Q-Guided GRPO-DT") of "Online Finetuning Decision Transformers with Pure
+RL Gradients" (Luo & Zhu): Algorithm 1 without its reset operation (line 6). Where GRPO-DT
+restores G environments to a reset point and rolls each out, this variant samples G actions from
+the current policy at a buffered (state, RTG) and scores each with a learned Q-function,
+R(a_i) = Q(s, a_i). Each iteration:
+
+  1. roll out N_full full trajectories with the current stochastic policy at g_online into a FIFO
+     replay of 32 trajectories (no hindsight return relabeling, no environment resets);
+  2. train a twin TD3 critic Q(s, a) on the replay's transitions as ODT+TD3 does (target policy
+     smoothing, clipped double Q, Polyak targets; the target action comes from a Polyak copy of
+     the DT at the next step's context window);
+  3. sample 16 trajectories with p(tau) proportional to |tau|, K=4 points in each by active
+     sampling; at each point draw G actions, score them with Q, group-normalise (Eq.
+     normalization), drop members within Delta_r of the group mean, push the one-step
+     "sub-trajectories" (window, action, old log-prob, advantage) into a FIFO of 2048;
+  4. a few policy updates with the GRPO objective (Eq. grpo_advantage; one step, so the
+     sequence-level ratio is the token ratio), PPO clipping, -beta KL(pi || pi_ref) and an
+     adaptive entropy bonus kappa * H with H >= -dim(A).
+
+Implementation details with where each comes from: docs/q_grpo_dt.md.
+
+    python q_grpo_dt.py --env-id ant-medium-replay-v2           # the paper's setting, needs the D4RL file
+    python q_grpo_dt.py --env-id hopper-random-v2               # offline: generated data, pretrains first
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable, Literal, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch_optimizer
+import tyro
+
+from common.datasets import puredt_cache_root
+from common.envs import DatasetError, get_spec
+from common.model import (
+    ContextWindow,
+    DecisionTransformer,
+    action_variance,
+    load_checkpoint,
+    save_checkpoint,
+    tanh_gaussian_entropy,
+    tanh_gaussian_kl,
+    tanh_gaussian_log_prob,
+    tanh_gaussian_mean_action,
+    tanh_gaussian_sample,
+)
+from common.state import BatchEnv
+
+# The paper's GRPO-DT table (appendix, Table "domain-specific"), one row per dataset name, as in
+# grpo_dt.py. Q-guided GRPO-DT uses n_batch, c_online, g_online, epsilon and Delta_r from it; the
+# columns in PRESET_UNUSED have no meaning here (no sub-trajectory rollouts: L_traj, L_eval and
+# their gamma) or are replaced by the Q-guided values of the appendix (lr 1e-5, kappa_init 1e-2).
+_COLUMNS = ("n_batch", "c_offline", "c_online", "g_online", "l_traj", "l_eval", "gamma", "clip_eps", "delta_r",
+            "learning_rate", "kappa_init")  # fmt: skip
+_TABLE = {
+    "hopper-medium-v2":          (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
+    "hopper-medium-replay-v2":   (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
+    "hopper-random-v2":          (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
+    "walker2d-medium-v2":        (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.04),
+    "walker2d-medium-replay-v2": (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.04),
+    "walker2d-random-v2":        (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.20),
+    "ant-medium-v2":             (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.04),
+    "ant-medium-replay-v2":      (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.04),
+    "ant-random-v2":             (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.20),
+    "door-cloned-v1":            (512, 5, 1, 3000, 10, 100, 0.99, 0.3, 0.5, 3e-5, 0.10),
+    "door-human-v1":             (512, 5, 1, 3000, 10, 100, 0.99, 0.3, 0.4, 3e-5, 0.04),
+    "pen-cloned-v1":             (512, 5, 1, 6000, 3, 30, 0.99, 0.3, 0.0, 3e-5, 0.02),
+    "pen-human-v1":              (512, 5, 1, 6000, 3, 30, 0.99, 0.3, 0.0, 3e-5, 0.02),
+    "hammer-cloned-v1":          (512, 5, 5, 4000, 10, 100, 0.99, 0.3, 0.0, 3e-5, 0.05),
+    "hammer-human-v1":           (512, 5, 5, 4000, 10, 100, 0.99, 0.3, 0.8, 3e-5, 0.05),
+    "antmaze-umaze-v2":          (256, 5, 1, 2, 10, 200, 1.0, 0.2, 0.0, 5e-5, 0.05),
+    "antmaze-umaze-diverse-v2":  (256, 1, 5, 2, 10, 200, 1.0, 0.2, 0.0, 5e-5, 0.05),
+}  # fmt: skip
+PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
+# Delta_r is not taken from the table either: the table's values are margins on 400-step discounted
+# returns, while a group here is 8 Q-values at one state, whose spread on hopper measured 0.04-3, so
+# the table's 2.0 dropped every member. Default 0 (keep every member off the mean); an argument.
+PRESET_UNUSED = ("c_offline", "l_traj", "l_eval", "gamma", "learning_rate", "kappa_init", "delta_r")
+# Paper appendix: 1 full trajectory per iteration on MuJoCo and AntMaze, 5 on Adroit.
+N_FULL = {"mujoco": 1, "adroit": 5, "antmaze": 1}
+# ODT+TD3's critic conventions (REFERENCE.md section 2), per benchmark group.
+CRITIC_LR = {"mujoco": 1e-3, "adroit": 2e-4, "antmaze": 2e-4}
+CRITIC_GAMMA = {"mujoco": 0.99, "adroit": 0.99, "antmaze": 0.998}
+CRITIC_LAYER_NORM = {"mujoco": False, "adroit": True, "antmaze": True}  # parameter-free, hidden layers
+EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
+ROLLOUT_SEED_STRIDE = 1_000_003
+FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds memory)
+
+
+@dataclass
+class Args:
+    exp_name: str = "q_grpo_dt"
+    """name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, CUDA is used when available"""
+    track: bool = False
+    """if toggled, the run is also logged to Weights & Biases"""
+    wandb_project_name: str = "puredt"
+    """the wandb project name"""
+    wandb_entity: Optional[str] = None
+    """the wandb entity (team)"""
+    run_dir: Optional[str] = None
+    """where metrics and checkpoints go (default runs/<env-id>__<exp-name>__<seed>)"""
+    save_every: int = 10
+    """write a resumable checkpoint every this many iterations (and at the end)"""
+    resume: bool = False
+    """continue from run_dir's checkpoint (buffers, critic and targets included) if there is one"""
+
+    # Algorithm specific arguments
+    env_id: str = "hopper-medium-v2"
+    """D4RL dataset name; selects the environment and the paper's preset"""
+    pretrained_path: Optional[str] = None
+    """checkpoint of pretrain_dt.py; without one, pretrain_dt.py runs first and its result is cached"""
+    pretrain_flags: str = ""
+    """extra flags for pretrain_dt.py when it runs here, e.g. '--num-updates 300 --hidden-size 128'"""
+    iterations: int = 200
+    """outer iterations T (paper: unspecified; an argument)"""
+    n_full: Optional[int] = None
+    """full trajectories per iteration (preset: 1 MuJoCo/AntMaze, 5 Adroit)"""
+    replay_size: int = 32
+    """full-trajectory FIFO replay, in trajectories (paper: 32, as GRPO-DT)"""
+    n_traj_sample: int = 16
+    """trajectories sampled from the replay per iteration, p proportional to length (GRPO-DT: 16)"""
+    n_score_points: int = 4
+    """(state, RTG) points per sampled trajectory whose G actions the critic scores (GRPO-DT's K=4)"""
+    point_sampling: Literal["active", "uniform"] = "active"
+    """how the points are picked in a trajectory: active (softmax of action variance, section 3.2) or uniform"""
+    group_size: int = 8
+    """group size G: actions sampled and scored at each point (paper: 8)"""
+    q_score: Literal["min", "q1"] = "min"
+    """R(a) = min(Q1, Q2) (default: the pessimistic twin estimate) or Q1 (TD3's actor convention)"""
+    sub_buffer_size: int = 2048
+    """one-step sub-trajectory FIFO buffer (paper: 2048)"""
+    n_updates: int = 8
+    """policy optimizer steps per iteration, each on n_batch entries (REFERENCE.md: '8 x 256')"""
+    n_batch: Optional[int] = None
+    """entries per policy optimizer step, drawn uniformly from the buffer (preset)"""
+    c_online: Optional[int] = None
+    """context length of online rollouts and updates (preset)"""
+    g_online: Optional[float] = None
+    """initial RTG of online rollouts and evaluation, raw reward units (preset)"""
+    clip_eps: Optional[float] = None
+    """PPO/GRPO clip epsilon (preset)"""
+    delta_r: float = 0.0
+    """drop members whose |Q - group mean Q| <= delta_r (transformed reward units; 0, not the table's value)"""
+    learning_rate: float = 1e-5
+    """LAMB learning rate of the policy (paper appendix, Q-guided: 1e-5)"""
+    kappa_init: float = 1e-2
+    """initial entropy dual variable kappa (paper appendix, Q-guided: 1e-2)"""
+    kappa_lr: float = 1e-4
+    """Adam learning rate of log kappa (ODT's temperature learning rate; paper: unspecified)"""
+    kl_beta: float = 1e-3
+    """KL coefficient beta (paper's common table)"""
+    ref_update_every: int = 4
+    """refresh pi_ref every this many policy updates (paper section 2)"""
+    weight_decay: float = 1e-4
+    """policy weight decay (paper's common table)"""
+    grad_clip: float = 0.5
+    """policy gradient-norm clip (paper's common table)"""
+
+    # The TD3 critic (paper appendix: "largely follows the practice of ODT+TD3"; REFERENCE.md section 2)
+    critic_steps: int = 600
+    """critic gradient steps per iteration (ODT+TD3: 600)"""
+    critic_batch: int = 256
+    """transitions per critic step, drawn uniformly from the replay (ODT+TD3: 256)"""
+    critic_hidden: int = 256
+    """width of the two hidden layers of each Q-network (ODT+TD3: 256-256)"""
+    critic_lr: Optional[float] = None
+    """AdamW learning rate of the critic (ODT+TD3: 1e-3 MuJoCo, 2e-4 Adroit/AntMaze)"""
+    critic_weight_decay: float = 1e-2
+    """AdamW weight decay of the critic (torch's AdamW default; ODT+TD3 sets none explicitly)"""
+    critic_gamma: Optional[float] = None
+    """TD discount (ODT+TD3: 0.99, 0.998 AntMaze)"""
+    tau: float = 0.005
+    """Polyak rate of the critic targets and the policy target (TD3)"""
+    policy_noise: float = 0.2
+    """std of the target policy smoothing noise (TD3)"""
+    noise_clip: float = 0.5
+    """the smoothing noise is clipped to +-noise_clip (TD3)"""
+    eval_episodes: int = 10
+    """evaluation episodes after each iteration (mean action, g_online)"""
+    bf16: bool = False
+    """bf16 autocast for rollout forwards"""
+
+    # filled at runtime
+    rtg_scale: float = 0.0
+    """RTG scale, read from the checkpoint"""
+
+
+def resolve(args: Args) -> Args:
+    """Fill every preset field the user left unset (the result is printed and logged)."""
+    spec = get_spec(args.env_id)
+    for key, value in PRESETS[args.env_id].items():
+        if key not in PRESET_UNUSED and getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.n_full is None:
+        args.n_full = N_FULL[spec.domain]
+    if args.critic_lr is None:
+        args.critic_lr = CRITIC_LR[spec.domain]
+    if args.critic_gamma is None:
+        args.critic_gamma = CRITIC_GAMMA[spec.domain]
+    if args.run_dir is None:
+        args.run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}")
+    return args
+
+
+def pretrained_checkpoint(args: Args) -> str:
+    """The checkpoint to finetune: --pretrained-path, or pretrain_dt.py's output, run and cached here."""
+    if args.pretrained_path is not None:
+        if not os.path.exists(args.pretrained_path):
+            raise DatasetError(f"--pretrained-path {args.pretrained_path} does not exist")
+        return args.pretrained_path
+    key = hashlib.sha1(f"{args.env_id} {args.seed} {args.pretrain_flags}".encode()).hexdigest()[:10]
+    run_dir = os.path.join(puredt_cache_root(), "pretrained", f"{args.env_id}__seed{args.seed}__{key}")
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if os.path.exists(path) and torch.load(path, map_location="cpu", weights_only=False).get("finished"):
+        print(f"using cached pretrained checkpoint {path}")
+        return path
+    print(f"no --pretrained-path: pretraining first with pretrain_dt.py (cached in {run_dir})")
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pretrain_dt.py")
+    cmd = [sys.executable, script, "--env-id", args.env_id, "--seed", str(args.seed), "--run-dir", run_dir, "--resume"]
+    cmd += args.pretrain_flags.split() + ([] if args.cuda else ["--no-cuda"])
+    if subprocess.run(cmd).returncode != 0:
+        sys.exit("error: pretraining failed (see its output above)")
+    return path
+
+
+# ALGO LOGIC: the TD3 critic (ODT+TD3's conventions, REFERENCE.md section 2)
+
+
+def transform_reward(family: str, reward):
+    """ODT+TD3's reward transforms for the critic: hammer r/1000, pen and door r/100, AntMaze r-1.
+
+    MuJoCo rewards are used as they are. Only the critic sees transformed rewards; the RTG tokens
+    and the logged returns stay in raw units.
+    """
+    if family == "hammer":
+        return reward / 1000.0
+    if family in ("pen", "door"):
+        return reward / 100.0
+    if family == "antmaze":
+        return reward - 1.0
+    return reward
+
+
+class TwinCritic(nn.Module):
+    """Two Q(s, a) MLPs, hidden 256-256 ReLU; a parameter-free LayerNorm after each hidden Linear
+    where ``layer_norm`` (ODT+TD3: every environment except MuJoCo). s is the normalised state."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, layer_norm: bool):
+        super().__init__()
+
+        def q_net() -> nn.Sequential:
+            layers, width = [], obs_dim + act_dim
+            for _ in range(2):
+                layers.append(nn.Linear(width, hidden))
+                if layer_norm:
+                    layers.append(nn.LayerNorm(hidden, elementwise_affine=False))
+                layers.append(nn.ReLU())
+                width = hidden
+            layers.append(nn.Linear(width, 1))
+            return nn.Sequential(*layers)
+
+        self.q1, self.q2 = q_net(), q_net()
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """state [..., obs_dim], action [..., act_dim] -> (Q1, Q2), each [...]."""
+        x = torch.cat([state, action], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def make_critic(env_id: str, hidden: int) -> TwinCritic:
+    """The twin critic of a dataset: LayerNorm off on MuJoCo, on on Adroit and AntMaze."""
+    spec = get_spec(env_id)
+    return TwinCritic(spec.obs_dim, spec.act_dim, hidden, CRITIC_LAYER_NORM[spec.domain])
+
+
+@torch.no_grad()
+def td3_target(
+    critic_target: Callable, next_state, next_mean_action, reward, terminated, gamma: float, policy_noise: float,
+    noise_clip: float, noise: Optional[torch.Tensor] = None,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """TD3's target y = r + gamma * (1 - terminated) * min(Q1', Q2')(s', a'), and a'.
+
+    a' = clip(pi_target(s') + clip(eps, -noise_clip, noise_clip), -1, 1), eps ~ N(0, policy_noise^2)
+    (target policy smoothing). ``noise`` (the unclipped eps) can be given; by default it is drawn.
+    Only termination stops bootstrapping; a time-limit truncation bootstraps (TD3, ODT+TD3).
+    Shapes: next_state [B, obs_dim], next_mean_action [B, act_dim], reward [B], terminated [B].
+    """
+    if noise is None:
+        noise = torch.randn_like(next_mean_action) * policy_noise
+    next_action = (next_mean_action + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
+    q1, q2 = critic_target(next_state, next_action)
+    return reward + gamma * (1.0 - terminated.float()) * torch.minimum(q1, q2), next_action
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """theta_target <- (1 - tau) theta_target + tau theta_source, for every parameter."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.mul_(1.0 - tau).add_(s, alpha=tau)
+
+
+# ALGO LOGIC: the GRPO side (as in grpo_dt.py, with Q-scored groups instead of reset rollouts)
+
+
+def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (normalization): A = (r - group mean) / group std, per group; and the Delta_r filter.
+
+    rewards [n_groups, G] (here R(a_i) = Q(s, a_i)) -> (advantages [n_groups, G], keep [n_groups, G]
+    bool). A member is kept when |r - mean| > delta_r. The std is the unbiased sample std, as in
+    grpo_dt.py. A group with zero spread gets advantage 0 (no NaN) and is dropped whole.
+    """
+    mean = rewards.mean(axis=1, keepdims=True)
+    std = rewards.std(axis=1, ddof=1, keepdims=True)
+    centred = rewards - mean
+    adv = np.divide(centred, std, out=np.zeros_like(centred), where=std > 0)
+    keep = np.abs(centred) > delta_r
+    return adv, keep
+
+
+def active_sampling_probs(variance: np.ndarray) -> np.ndarray:
+    """Paper section 3.2: p_h = softmax_h(sigma_h^2), sigma_h^2 = mean over action dims of the variance.
+
+    variance [T, act_dim] -> p [T].
+    """
+    score = variance.mean(axis=1)
+    z = np.exp(score - score.max())  # softmax, shifted for stability
+    return z / z.sum()
+
+
+def clipped_objective(ratio, adv, clip_eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """PPO's clipped surrogate min(w A, clip(w, 1-eps, 1+eps) A), averaged; and the clip fraction.
+
+    One-step sub-trajectories: the sequence-level ratio of Eq. (grpo_advantage) is the ratio of
+    the single action, ratio [B].
+    """
+    surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
+    clipped = ((ratio - 1).abs() > clip_eps).float()
+    return surrogate.mean(), clipped.mean()
+
+
+def policy_on_windows(model: DecisionTransformer, windows: dict, chunk: int = FORWARD_CHUNK):
+    """(mu, log_std) [N, act_dim] at the newest step of N stored context windows."""
+    mus, log_stds = [], []
+    for i in range(0, len(windows["states"]), chunk):
+        w = {k: v[i : i + chunk] for k, v in windows.items()}
+        mask = None if bool(w["mask"].all()) else w["mask"]
+        mu, log_std = model(w["states"], w["actions"], w["rtg"], w["timesteps"], mask)
+        mus.append(mu[:, -1])
+        log_stds.append(log_std[:, -1])
+    return torch.cat(mus), torch.cat(log_stds)
+
+
+@torch.no_grad()
+def run_episodes(model, env_id, n, seed, g_online, context, state_mean, state_std, rtg_scale, device,
+                 deterministic: bool, bf16=False) -> tuple[list[dict], int]:  # fmt: skip
+    """n full episodes in one batch (no resets during them); returns per-episode records and env steps.
+
+    Each record holds, per step t: the context window the policy saw (ContextWindow.get_rows), the
+    raw RTG token, the action, the raw reward; the window of the step after the last one (the
+    TD target's s' there); whether the episode terminated (not truncated); return and length.
+    """
+    model.eval()
+    envs = BatchEnv(env_id, n)
+    obs = envs.reset(seed)
+    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n, float(g_online))
+    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
+    steps = [{"windows": [], "rtg": [], "actions": [], "rewards": []} for _ in range(n)]
+    final_window, terminal = [None] * n, np.zeros(n, dtype=bool)
+    env_steps = 0
+    while envs.alive.any():
+        alive = np.flatnonzero(envs.alive)
+        rows = window.get_rows(alive)  # the context the policy sees at this step
+        action = window.act(model, deterministic=deterministic, amp=bf16)[0].cpu().numpy()
+        window.push_action(alive, action[alive])
+        for k, i in enumerate(alive):
+            steps[i]["windows"].append({key: v[k] for key, v in rows.items()})
+            steps[i]["rtg"].append(rtg[i])
+            steps[i]["actions"].append(action[i])
+        obs, reward, terminated, _ = envs.step(action)  # finished environments are not stepped
+        env_steps += len(alive)
+        rtg[alive] -= reward[alive]
+        for i in alive:
+            steps[i]["rewards"].append(reward[i])
+        # every stepped row rolls on, also the ones that just ended: their rolled window is s' there
+        window.push_step(alive, (obs[alive] - state_mean) / state_std, rtg[alive] * rtg_scale)
+        for i in alive[~envs.alive[alive]]:
+            final_window[i] = {key: v[0] for key, v in window.get_rows([i]).items()}
+            terminal[i] = terminated[i]
+    envs.close()
+    episodes = []
+    for i in range(n):
+        rec = steps[i]
+        episodes.append({
+            "windows": {k: np.stack([w[k] for w in rec["windows"]]) for k in rec["windows"][0]},  # [T, c, ...]
+            "final_window": final_window[i],  # {k: [c, ...]}
+            "rtg": np.asarray(rec["rtg"]),  # [T] raw RTG token at each step
+            "actions": np.stack(rec["actions"]).astype(np.float32),  # [T, act_dim]
+            "rewards": np.asarray(rec["rewards"]),  # [T] raw
+            "terminated": bool(terminal[i]),
+            "return": float(np.sum(rec["rewards"])),
+            "length": len(rec["rewards"]),
+        })  # fmt: skip
+    return episodes, env_steps
+
+
+def replay_transitions(replay: list[dict], family: str, device) -> dict:
+    """All transitions of the replay as device tensors: s [N, obs], a, r (transformed), done, next windows.
+
+    The next step's context is the next step's stored window (the window shifted by one step);
+    after the last step it is the trajectory's final window.
+    """
+    nxt = {k: np.concatenate([np.concatenate([tr["windows"][k][1:], tr["final_window"][k][None]]) for tr in replay])
+           for k in replay[0]["windows"]}  # fmt: skip
+    done = np.concatenate([np.arange(tr["length"]) == tr["length"] - 1 if tr["terminated"] else
+                           np.zeros(tr["length"], dtype=bool) for tr in replay])  # fmt: skip
+
+    def to(x, dt=torch.float32):
+        return torch.as_tensor(x, dtype=dt, device=device)
+
+    return {
+        "state": to(np.concatenate([tr["windows"]["states"][:, -1] for tr in replay])),  # [N, obs] normalised
+        "action": to(np.concatenate([tr["actions"] for tr in replay])),  # [N, act_dim]
+        "reward": to(transform_reward(family, np.concatenate([tr["rewards"] for tr in replay]))),  # [N]
+        "terminated": to(done, torch.bool),  # [N]
+        "next_windows": {k: torch.as_tensor(v, device=device) for k, v in nxt.items()},  # [N, c, ...]
+    }
+
+
+@torch.no_grad()
+def choose_points(model, replay, n_traj, k, rng, mode, device) -> list[tuple[int, int]]:
+    """Algorithm 1 lines 3-5: trajectories with p proportional to length, then K steps in each.
+
+    Steps are drawn i.i.d. from p_h = softmax(sigma_h^2) under the current policy (active
+    sampling), or uniformly. Returns (trajectory index, step) pairs, K consecutive per trajectory.
+    """
+    lengths = np.array([tr["length"] for tr in replay], dtype=np.float64)
+    picked = rng.choice(len(replay), size=n_traj, replace=True, p=lengths / lengths.sum())
+    points = []
+    for j in picked:
+        tr = replay[j]
+        if mode == "active":
+            windows = {key: torch.as_tensor(v, device=device) for key, v in tr["windows"].items()}
+            _, log_std = policy_on_windows(model, windows)
+            p = active_sampling_probs(action_variance(log_std).cpu().numpy())
+        else:
+            p = np.full(tr["length"], 1.0 / tr["length"])
+        points += [(int(j), int(h)) for h in rng.choice(tr["length"], size=k, replace=True, p=p)]
+    return points
+
+
+@torch.no_grad()
+def q_scored_groups(model, critic, points, replay, group_size: int, q_score: str, device) -> dict:
+    """Section 3.3.1: G actions a_i ~ pi(. | s_h, g_h) at each point, R(a_i) = Q(s_h, a_i).
+
+    Returns the group-major entries of the would-be sub-trajectory buffer: windows w_* [P*G, c, ...],
+    actions [P*G, act_dim], old_logp [P*G] (log pi_old of each action on its window), and the
+    scores q [P, G].
+    """
+    P = len(points)
+    rows = [{k: v[h] for k, v in replay[j]["windows"].items()} for j, h in points]
+    windows = {k: torch.as_tensor(np.stack([r[k] for r in rows]), device=device) for k in rows[0]}  # [P, c, ...]
+    mu, log_std = policy_on_windows(model, windows)  # [P, act_dim]
+    mu_g = mu[:, None].expand(P, group_size, -1)  # [P, G, act_dim]
+    log_std_g = log_std[:, None].expand(P, group_size, -1)
+    actions, _ = tanh_gaussian_sample(mu_g, log_std_g)
+    # log pi_old of the stored action as the update will compute it (same clamp before atanh)
+    old_logp = tanh_gaussian_log_prob(mu_g, log_std_g, actions)  # [P, G]
+    state = windows["states"][:, -1][:, None].expand(P, group_size, -1)  # [P, G, obs] normalised s_h
+    q1, q2 = critic(state, actions)
+    q = torch.minimum(q1, q2) if q_score == "min" else q1  # [P, G]
+    return {
+        **{f"w_{k}": v.repeat_interleave(group_size, dim=0) for k, v in windows.items()},  # [P*G, c, ...]
+        "actions": actions.reshape(P * group_size, -1),
+        "old_logp": old_logp.reshape(-1),
+        "q": q.cpu().numpy().astype(np.float64),
+    }
+
+
+def append_fifo(buffer: Optional[dict], new: dict, capacity: int) -> dict:
+    """FIFO of dict-of-tensors: append rows, keep the newest ``capacity``."""
+    if buffer is None:
+        return {k: v[-capacity:] for k, v in new.items()}
+    return {k: torch.cat([buffer[k], new[k]])[-capacity:] for k in buffer}
+
+
+def entry_policy(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu, log_std) [B, act_dim] of the model on the buffer entries' windows."""
+    return policy_on_windows(model, {k[2:]: v for k, v in batch.items() if k.startswith("w_")})
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        args = resolve(args)
+        spec = get_spec(args.env_id)
+        ckpt_file = pretrained_checkpoint(args)
+    except DatasetError as e:
+        sys.exit(f"error: {e}")
+
+    # TRY NOT TO MODIFY: seeding, device, run directory
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    rng = np.random.default_rng(args.seed)
+    os.makedirs(args.run_dir, exist_ok=True)
+    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
+    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+
+    # ALGO LOGIC: the pretrained policy, its targets, the critic, optimizers
+    model, pre = load_checkpoint(ckpt_file, device)
+    if pre["dataset"] != args.env_id:
+        sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
+    state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
+    state_std = np.asarray(pre["state_std"], dtype=np.float32)
+    args.rtg_scale = float(pre["rtg_scale"])
+    model.set_dropout(0.0)  # paper: dropout disabled in finetuning
+    with torch.no_grad():
+        model.log_temperature.fill_(np.log(args.kappa_init))  # paper appendix, Q-guided: kappa_init 1e-2
+    optimizer = torch_optimizer.Lamb(model.optim_groups(args.weight_decay), lr=args.learning_rate, eps=1e-8)
+    kappa_optimizer = torch.optim.Adam([model.log_temperature], lr=args.kappa_lr)
+    ref_model = copy.deepcopy(model).requires_grad_(False)  # pi_ref, refreshed every ref_update_every updates
+    policy_target = copy.deepcopy(model).requires_grad_(False)  # TD3's Polyak copy of the actor
+    critic = make_critic(args.env_id, args.critic_hidden).to(device)
+    critic_target = copy.deepcopy(critic).requires_grad_(False)
+    critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=args.critic_weight_decay)
+    target_entropy = -float(spec.act_dim)  # rho = -dim(A)
+    print("resolved config:", json.dumps(asdict(args)))
+    print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
+
+    replay: list[dict] = []  # FIFO of full trajectories
+    sub_buffer: Optional[dict] = None  # FIFO of one-step sub-trajectories
+    start_iter, env_steps, n_policy_updates, n_critic_updates = 0, 0, 0, 0
+
+    # TRY NOT TO MODIFY: resume (buffers, critic, targets, optimizers, RNG and counters included)
+    if args.resume and os.path.exists(run_ckpt):
+        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+        model.load_state_dict(ck["model_state"])
+        ref_model.load_state_dict(ck["ref_model_state"])
+        policy_target.load_state_dict(ck["policy_target_state"])
+        critic.load_state_dict(ck["critic_state"])
+        critic_target.load_state_dict(ck["critic_target_state"])
+        optimizer.load_state_dict(ck["optimizer"])
+        kappa_optimizer.load_state_dict(ck["kappa_optimizer"])
+        critic_optimizer.load_state_dict(ck["critic_optimizer"])
+        replay, sub_buffer = ck["replay"], ck["sub_buffer"]
+        start_iter, env_steps = ck["iteration"], ck["env_steps"]
+        n_policy_updates, n_critic_updates = ck["n_policy_updates"], ck["n_critic_updates"]
+        rng.bit_generator.state = ck["numpy_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        print(f"resumed from {run_ckpt} at iteration {start_iter}")
+        if os.path.exists(metrics_path):
+            with open(metrics_path) as f:
+                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
+            with open(metrics_path, "w") as f:
+                f.writelines(kept)
+    elif os.path.exists(metrics_path):
+        os.remove(metrics_path)
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
+                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
+
+    def log(row: dict) -> None:
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if args.track:
+            wandb.log(row, step=row["iteration"])
+
+    def save(iteration: int) -> None:
+        save_checkpoint(
+            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+            eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
+            dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, args=asdict(args),
+            iteration=iteration, env_steps=env_steps, n_policy_updates=n_policy_updates,
+            n_critic_updates=n_critic_updates, ref_model_state=ref_model.state_dict(),
+            policy_target_state=policy_target.state_dict(), critic_state=critic.state_dict(),
+            critic_target_state=critic_target.state_dict(), optimizer=optimizer.state_dict(),
+            kappa_optimizer=kappa_optimizer.state_dict(), critic_optimizer=critic_optimizer.state_dict(),
+            replay=replay, sub_buffer=sub_buffer, numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+        )  # fmt: skip
+
+    def evaluate() -> np.ndarray:
+        """eval_episodes in parallel with the mean action at g_online; returns the raw returns."""
+        episodes, _ = run_episodes(model, args.env_id, args.eval_episodes, args.seed + EVAL_SEED_OFFSET, args.g_online,
+                                   args.c_online, state_mean, state_std, args.rtg_scale, device, deterministic=True,
+                                   bf16=args.bf16)  # fmt: skip
+        return np.array([e["return"] for e in episodes])
+
+    if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
+        returns = evaluate()
+        score = float(spec.normalized_score(returns).mean())
+        print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
+        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
+
+    for iteration in range(start_iter + 1, args.iterations + 1):
+        times, stats = {}, {}
+
+        # ALGO LOGIC: Algorithm 1 line 2, full trajectories into the FIFO replay (no relabeling, no resets)
+        t0 = time.time()
+        seed = args.seed * ROLLOUT_SEED_STRIDE + iteration * args.n_full
+        new_trajs, steps = run_episodes(model, args.env_id, args.n_full, seed, args.g_online, args.c_online,
+                                        state_mean, state_std, args.rtg_scale, device, deterministic=False,
+                                        bf16=args.bf16)  # fmt: skip
+        replay = (replay + new_trajs)[-args.replay_size :]
+        env_steps += steps  # the only environment interaction of an iteration
+        times["full_rollouts"] = time.time() - t0
+
+        # ALGO LOGIC: the TD3 critic on the replay's transitions (ODT+TD3, REFERENCE.md section 2)
+        t0 = time.time()
+        data = replay_transitions(replay, spec.family, device)
+        n_trans = data["state"].shape[0]
+        crit = {"q1_loss": [], "q2_loss": [], "q_mean": [], "target_mean": []}
+        critic.train()
+        for _ in range(args.critic_steps):
+            idx = torch.as_tensor(rng.integers(n_trans, size=args.critic_batch), device=device)
+            with torch.no_grad():  # a' from the Polyak copy of the DT at s' (the next step's window)
+                mu_next, _ = policy_on_windows(policy_target, {k: v[idx] for k, v in data["next_windows"].items()})
+            next_state = data["next_windows"]["states"][idx, -1]  # [B, obs] normalised s'
+            next_mean_action = tanh_gaussian_mean_action(mu_next)
+            y, _ = td3_target(critic_target, next_state, next_mean_action, data["reward"][idx], data["terminated"][idx],
+                              args.critic_gamma, args.policy_noise, args.noise_clip)  # fmt: skip
+            q1, q2 = critic(data["state"][idx], data["action"][idx])
+            q1_loss, q2_loss = F.mse_loss(q1, y), F.mse_loss(q2, y)
+            critic_optimizer.zero_grad(set_to_none=True)
+            (q1_loss + q2_loss).backward()
+            critic_optimizer.step()
+            polyak_update(critic_target, critic, args.tau)
+            polyak_update(policy_target, model, args.tau)  # both targets follow at the critic's step rate
+            n_critic_updates += 1
+            for key, val in (("q1_loss", q1_loss), ("q2_loss", q2_loss), ("q_mean", q1.mean()),
+                             ("target_mean", y.mean())):  # fmt: skip
+                crit[key].append(float(val.detach()))
+        critic.eval()
+        stats.update({f"critic/{k}": float(np.mean(v)) for k, v in crit.items() if v})
+        stats["critic/replay_transitions"] = int(n_trans)
+        times["critic"] = time.time() - t0
+
+        # ALGO LOGIC: lines 3-8 with Q in place of resets: points, G scored actions each, advantages, buffer
+        t0 = time.time()
+        model.eval()
+        points = choose_points(model, replay, args.n_traj_sample, args.n_score_points, rng, args.point_sampling,
+                               device)  # fmt: skip
+        groups = q_scored_groups(model, critic, points, replay, args.group_size, args.q_score, device)
+        group_q = groups.pop("q")  # [n_points, G] raw Q values
+        adv, keep = group_advantages(group_q, args.delta_r)  # [n_points, G]
+        keep_idx = torch.as_tensor(np.flatnonzero(keep.reshape(-1)), device=device)
+        groups["advantage"] = torch.as_tensor(adv.reshape(-1), dtype=torch.float32, device=device)
+        if len(keep_idx):
+            sub_buffer = append_fifo(sub_buffer, {k: v[keep_idx] for k, v in groups.items()}, args.sub_buffer_size)
+        times["scoring"] = time.time() - t0
+        stats.update({
+            "sub/q_mean": float(group_q.mean()), "sub/q_group_std": float(group_q.std(1, ddof=1).mean()),
+            "sub/kept_fraction": float(keep.mean()), "sub/filtered_fraction": 1.0 - float(keep.mean()),
+            "sub/advantage_abs_mean": float(np.abs(adv[keep]).mean()) if keep.any() else 0.0,
+            "sub/buffer_size": 0 if sub_buffer is None else int(sub_buffer["advantage"].shape[0]),
+        })  # fmt: skip
+
+        # ALGO LOGIC: line 10, GRPO updates (Eq. grpo_advantage; one step, so sequence ratio = token ratio)
+        t0 = time.time()
+        model.train()  # dropout is 0, so train() and eval() compute the same function
+        upd = {"ratio_mean": [], "clip_frac": [], "kl": [], "entropy": [], "kappa": [], "loss": []}
+        for _ in range(args.n_updates if sub_buffer is not None else 0):
+            size = sub_buffer["advantage"].shape[0]
+            idx = torch.as_tensor(rng.choice(size, size=min(args.n_batch, size), replace=False), device=device)
+            batch = {k: v[idx] for k, v in sub_buffer.items()}
+            mu, log_std = entry_policy(model, batch)  # [B, act_dim]
+            logp = tanh_gaussian_log_prob(mu, log_std, batch["actions"])  # [B]
+            ratio = torch.exp(logp - batch["old_logp"])
+            surrogate, clip_frac = clipped_objective(ratio, batch["advantage"], args.clip_eps)
+            with torch.no_grad():
+                mu_ref, log_std_ref = entry_policy(ref_model, batch)
+            kl = tanh_gaussian_kl(mu, log_std, mu_ref, log_std_ref).mean()  # KL(pi || pi_ref)
+            entropy = tanh_gaussian_entropy(mu, log_std).mean()
+            kappa = model.temperature
+            loss = -surrogate + args.kl_beta * kl - kappa.detach() * entropy
+
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            optimizer.step()
+            # dual step: kappa grows while H < rho and shrinks while H > rho
+            kappa_loss = kappa * (entropy - target_entropy).detach()
+            kappa_optimizer.zero_grad(set_to_none=True)
+            kappa_loss.backward()
+            kappa_optimizer.step()
+            n_policy_updates += 1
+            if n_policy_updates % args.ref_update_every == 0:  # slow reference (paper section 2)
+                ref_model.load_state_dict(model.state_dict())
+            for key, val in (("ratio_mean", ratio.mean()), ("clip_frac", clip_frac), ("kl", kl),
+                             ("entropy", entropy), ("kappa", kappa), ("loss", loss)):  # fmt: skip
+                upd[key].append(float(val.detach()))
+        stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v})
+        times["updates"] = time.time() - t0
+
+        # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
+        t0 = time.time()
+        returns = evaluate()
+        times["eval"] = time.time() - t0
+        score = spec.normalized_score(returns)
+
+        # TRY NOT TO MODIFY: logging and checkpoints
+        row = {"iteration": iteration, "env_steps": env_steps, "eval/normalized_score": float(score.mean()),
+               "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+               "rollout/full_return": float(np.mean([t["return"] for t in new_trajs])),
+               "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
+               "rollout/env_steps": int(steps), **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
+        log(row)
+        print(
+            f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
+            f"env_steps {env_steps}  q_loss {stats.get('critic/q1_loss', float('nan')):.3f}  "
+            f"Q {stats['sub/q_mean']:.2f}  kept {stats['sub/kept_fraction']:.2f}  "
+            f"ratio {stats.get('train/ratio_mean', float('nan')):.3f}  clip {stats.get('train/clip_frac', 0):.2f}  "
+            f"kl {stats.get('train/kl', 0):.4f}  H {stats.get('train/entropy', float('nan')):.2f}  "
+            f"kappa {stats.get('train/kappa', float('nan')):.3f}  "
+            f"time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
+        )
+        if iteration % args.save_every == 0 or iteration == args.iterations:
+            save(iteration)
+    print(f"checkpoint: {run_ckpt}")
+    if args.track:
+        wandb.finish()
