@@ -1,0 +1,770 @@
+"""ODT+TD3 and ODT: the two supervised online-DT baselines of the paper, in one script.
+
+"Online Finetuning Decision Transformers with Pure RL Gradients" (Luo & Zhu) compares GRPO-DT and
+PPO-DT against two online Decision Transformers that still learn with a supervised objective and
+hindsight return relabeling (paper section 2, "Online finetuning of Decision Transformers"):
+
+- ``--mode odt_td3`` (default): ODT+TD3 (Yan et al. 2024, "Reinforcement Learning Gradients as
+  Vitamin for Online Finetuning Decision Transformers"). A *deterministic* DT trained with
+  ``MSE(a_hat, a) + alpha * (-Q1(s, a_hat))`` over every real position of the context window,
+  and a TD3 twin critic Q(s, a) whose target action comes from a Polyak copy of the DT applied to
+  the context window shifted one step. Rollouts add Gaussian exploration noise. The critic is
+  trained during offline pretraining too.
+- ``--mode odt``: the Online Decision Transformer (Zheng et al. 2022). A stochastic (tanh-Gaussian)
+  DT trained with the negative log-likelihood and an adaptive entropy temperature; no critic.
+
+Each iteration: roll out trajectories at the online RTG (until at least ``min_env_steps`` new steps
+on *-random-* datasets), relabel their RTG tokens with the returns they achieved (hindsight return
+relabeling, which section 3.1 of the paper argues against for importance-sampling methods; these
+baselines have no importance ratio and keep it), push them into a FIFO replay of trajectories
+seeded with the best offline trajectories, then train on length-proportional samples of it.
+
+Implementation details, with where each comes from: docs/odt_td3.md.
+
+    python odt_td3.py --env-id hopper-random-v2                 # ODT+TD3, paper-size (slow on a CPU)
+    python odt_td3.py --env-id hopper-random-v2 --mode odt      # ODT
+    python odt_td3.py --env-id hopper-random-v2 --generated-steps 20000 --hidden-size 64 --n-layer 2 \
+        --n-head 1 --batch-size 64 --warmup-steps 100 --pretrain-updates 300 --critic-steps 60 \
+        --actor-steps 30 --iterations 20                   # CPU-sized: minutes (docs/odt_td3.md, Results)
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch_optimizer
+import tyro
+
+from common.datasets import load_trajectories, returns_to_go, sample_trajectory_indices, state_mean_std
+from common.envs import DatasetError, get_spec
+from common.model import (
+    ContextWindow,
+    DecisionTransformer,
+    DTConfig,
+    load_checkpoint,
+    save_checkpoint,
+    tanh_gaussian_entropy,
+    tanh_gaussian_log_prob,
+)
+from common.state import BatchEnv
+
+# Per-dataset values (docs/odt_td3.md, implementation details 3-6):
+#   context, batch_size: the paper's c_offline and n_batch (GRPO-DT table; the paper's common settings
+#     "largely follow" ODT+TD3's);
+#   eval_rtg, online_rtg: ODT's (hopper 3600 / 7200, REFERENCE.md section 2; walker2d 5000 / 10000 and
+#     ant 6000 / 12000 in ODT's appendix, i.e. online = the paper's g_online and eval = half of it). Where
+#     neither baseline's value is known here (Adroit, AntMaze), both are the paper's g_online;
+#   pretrain_updates: ODT's pretraining lengths (REFERENCE.md section 1);
+#   critic_lr, gamma: ODT+TD3's (REFERENCE.md section 2);
+#   pretrain_alpha: the RL-gradient weight during pretraining, 0.1 on AntMaze only (decision, see docs);
+#   min_env_steps: ODT+TD3 collects at least 1000 new steps per iteration on random datasets.
+_COLUMNS = ("context", "batch_size", "eval_rtg", "online_rtg", "pretrain_updates", "critic_lr", "gamma",
+            "pretrain_alpha", "min_env_steps")  # fmt: skip
+_TABLE = {
+    "hopper-medium-v2":          (20, 256, 3600, 7200, 5000, 1e-3, 0.99, 0.0, 0),
+    "hopper-medium-replay-v2":   (20, 256, 3600, 7200, 5000, 1e-3, 0.99, 0.0, 0),
+    "hopper-random-v2":          (20, 256, 3600, 7200, 5000, 1e-3, 0.99, 0.0, 1000),
+    "walker2d-medium-v2":        (20, 256, 5000, 10000, 10000, 1e-3, 0.99, 0.0, 0),
+    "walker2d-medium-replay-v2": (20, 256, 5000, 10000, 10000, 1e-3, 0.99, 0.0, 0),
+    "walker2d-random-v2":        (20, 256, 5000, 10000, 10000, 1e-3, 0.99, 0.0, 1000),
+    "ant-medium-v2":             (20, 256, 6000, 12000, 5000, 1e-3, 0.99, 0.0, 0),
+    "ant-medium-replay-v2":      (20, 256, 6000, 12000, 5000, 1e-3, 0.99, 0.0, 0),
+    "ant-random-v2":             (20, 256, 6000, 12000, 5000, 1e-3, 0.99, 0.0, 1000),
+    "door-cloned-v1":            (5, 512, 3000, 3000, 40000, 2e-4, 0.99, 0.0, 0),
+    "door-human-v1":             (5, 512, 3000, 3000, 40000, 2e-4, 0.99, 0.0, 0),
+    "pen-cloned-v1":             (5, 512, 6000, 6000, 40000, 2e-4, 0.99, 0.0, 0),
+    "pen-human-v1":              (5, 512, 6000, 6000, 40000, 2e-4, 0.99, 0.0, 0),
+    "hammer-cloned-v1":          (5, 512, 4000, 4000, 40000, 2e-4, 0.99, 0.0, 0),
+    "hammer-human-v1":           (5, 512, 4000, 4000, 40000, 2e-4, 0.99, 0.0, 0),
+    "antmaze-umaze-v2":          (5, 256, 2, 2, 200000, 2e-4, 0.998, 0.1, 0),
+    "antmaze-umaze-diverse-v2":  (1, 256, 2, 2, 200000, 2e-4, 0.998, 0.1, 0),
+}  # fmt: skip
+PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
+# RTG scale (REFERENCE.md section 1): rewards in raw units on MuJoCo and Adroit, 0/1 on AntMaze.
+RTG_SCALE = {"mujoco": 1e-3, "adroit": 1e-3, "antmaze": 1.0}
+# ODT's evaluation / online-rollout context (eval_context_length 5), capped at the training context.
+ODT_EVAL_CONTEXT = 5
+EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
+ROLLOUT_SEED_STRIDE = 1_000_003
+
+
+@dataclass
+class Args:
+    exp_name: Optional[str] = None
+    """name of this experiment (part of the run name; default: the mode)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, CUDA is used when available"""
+    track: bool = False
+    """if toggled, the run is also logged to Weights & Biases"""
+    wandb_project_name: str = "puredt"
+    """the wandb project name"""
+    wandb_entity: Optional[str] = None
+    """the wandb entity (team)"""
+    run_dir: Optional[str] = None
+    """where metrics and checkpoints go (default runs/<env-id>__<exp-name>__<seed>)"""
+    save_every: int = 10
+    """write a resumable checkpoint every this many iterations (and after pretraining, and at the end)"""
+    resume: bool = False
+    """continue from run_dir's checkpoint (replay, critic, targets, optimizers, RNG) if there is one"""
+
+    # Algorithm specific arguments
+    mode: Literal["odt_td3", "odt"] = "odt_td3"
+    """odt_td3: deterministic DT + TD3 critic (Yan et al. 2024); odt: stochastic DT, NLL + entropy (Zheng et al.)"""
+    env_id: str = "hopper-medium-v2"
+    """D4RL dataset name; selects the environment and the preset"""
+    dataset_path: Optional[str] = None
+    """a D4RL-format HDF5 file to use instead of looking up the dataset"""
+    minari_download: bool = False
+    """allow downloading the matching Minari dataset (needs network)"""
+    generated_steps: int = 1_000_000
+    """size of the generated stand-in for *-random-* names when no D4RL data is found"""
+    pretrained_path: Optional[str] = None
+    """odt mode only: a checkpoint of pretrain_dt.py to finetune (without one, pretraining runs here)"""
+    iterations: int = 500
+    """online iterations (ODT's outer loop; paper: more than Yan et al. report, unspecified; an argument)"""
+    pretrain_updates: Optional[int] = None
+    """actor updates of offline pretraining (preset: ODT's, e.g. 5000 on hopper)"""
+    critic_steps: int = 600
+    """critic updates per iteration (ODT+TD3: 600; in pretraining: this ratio to actor_steps per actor update)"""
+    actor_steps: int = 300
+    """policy updates per iteration (ODT and ODT+TD3: 300)"""
+    batch_size: Optional[int] = None
+    """segments per update (preset)"""
+    context: Optional[int] = None
+    """training context length K (preset)"""
+    eval_context: Optional[int] = None
+    """context of online rollouts and evaluation (default: ODT's 5, capped at context)"""
+    eval_rtg: Optional[float] = None
+    """initial RTG of the evaluation episodes, raw reward units (preset)"""
+    online_rtg: Optional[float] = None
+    """initial RTG of the exploration rollouts, raw reward units (preset)"""
+    rtg_scale: Optional[float] = None
+    """RTG scale (preset: 1e-3 MuJoCo and Adroit, 1 AntMaze)"""
+    replay_size: int = 1000
+    """FIFO replay, in trajectories, seeded with the highest-return offline ones (ODT: 1000)"""
+    rollout_envs: int = 1
+    """environments rolled out together per collection round (ODT: 1 trajectory per iteration)"""
+    min_env_steps: Optional[int] = None
+    """keep collecting rounds until this many new env steps this iteration (preset: 1000 on random datasets)"""
+    learning_rate: float = 1e-4
+    """LAMB learning rate of the DT (ODT)"""
+    weight_decay: float = 5e-4
+    """LAMB weight decay (ODT)"""
+    warmup_steps: int = 10_000
+    """linear learning-rate warmup over actor updates, pretraining and online together (ODT)"""
+    grad_clip: float = 0.25
+    """gradient-norm clip of the DT (ODT)"""
+    dropout: float = 0.1
+    """DT dropout, pretraining and online (ODT's code never switches it off)"""
+    hidden_size: int = 512
+    """DT embedding width (paper: 512)"""
+    n_layer: int = 4
+    """DT layers (paper: 4)"""
+    n_head: int = 4
+    """DT attention heads (paper: 4)"""
+    init_temperature: float = 0.1
+    """odt mode: initial entropy temperature (ODT)"""
+    temperature_lr: float = 1e-4
+    """odt mode: Adam learning rate of the log-temperature (ODT)"""
+    alpha: float = 0.1
+    """odt_td3 mode: weight of the RL term -Q1(s, a_hat) in the online actor loss (ODT+TD3: 0.1; odt mode: 0)"""
+    pretrain_alpha: Optional[float] = None
+    """odt_td3 mode: weight of -Q1 during pretraining (preset: 0.1 AntMaze, 0 otherwise)"""
+    exploration_noise: float = 0.1
+    """odt_td3 mode: std of the Gaussian noise added to rollout actions, then clipped to [-1, 1] (ODT+TD3)"""
+    policy_noise: float = 0.2
+    """TD3 target-policy smoothing noise std"""
+    noise_clip: float = 0.5
+    """TD3 smoothing noise clip"""
+    tau: float = 0.005
+    """Polyak rate of the target DT and target critic"""
+    gamma: Optional[float] = None
+    """critic discount (preset: 0.99, 0.998 AntMaze)"""
+    critic_lr: Optional[float] = None
+    """AdamW learning rate of the critic (preset: 1e-3 MuJoCo, 2e-4 Adroit/AntMaze)"""
+    critic_weight_decay: float = 1e-2
+    """AdamW weight decay of the critic (torch's default; ODT+TD3's value not at hand)"""
+    critic_hidden: int = 256
+    """critic MLP width, 2 hidden layers (ODT+TD3: 256)"""
+    eval_every: int = 1
+    """evaluate every this many iterations (project convention: every iteration; ODT: 10)"""
+    eval_episodes: int = 10
+    """evaluation episodes (mean/deterministic action, eval_rtg), batched"""
+    log_every: int = 100
+    """print a progress line every this many pretraining updates"""
+
+    # filled at runtime
+    dataset_source: str = ""
+    """where the data came from (set at runtime)"""
+
+
+def resolve(args: Args) -> Args:
+    """Fill every preset field the user left unset (the result is printed and logged)."""
+    spec = get_spec(args.env_id)
+    for key, value in PRESETS[args.env_id].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.rtg_scale is None:
+        args.rtg_scale = RTG_SCALE[spec.domain]
+    if args.eval_context is None:
+        args.eval_context = min(ODT_EVAL_CONTEXT, args.context)
+    if args.mode == "odt":
+        args.alpha, args.pretrain_alpha = 0.0, 0.0  # ODT = alpha 0, no critic
+    if args.exp_name is None:
+        args.exp_name = args.mode
+    if args.run_dir is None:
+        args.run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}")
+    return args
+
+
+# ALGO LOGIC: the pieces of ODT / ODT+TD3, as plain functions
+
+
+def critic_uses_layer_norm(env_id: str) -> bool:
+    """ODT+TD3: parameter-free LayerNorm on every hidden layer of the critic, except on MuJoCo."""
+    return get_spec(env_id).domain != "mujoco"
+
+
+def reward_transform(rewards: np.ndarray, env_id: str) -> np.ndarray:
+    """ODT+TD3's per-environment reward transform for the critic: hammer r/1000, pen and door r/100, AntMaze r-1.
+
+    The DT's RTG tokens keep the raw rewards (decision: the transforms are the critic's; the RTG
+    scale and the online/eval RTGs are in raw reward units).
+    """
+    family = get_spec(env_id).family
+    rewards = np.asarray(rewards, np.float32)
+    if family == "hammer":
+        return rewards / 1000.0
+    if family in ("pen", "door"):
+        return rewards / 100.0
+    if family == "antmaze":
+        return rewards - 1.0
+    return rewards
+
+
+class TwinCritic(nn.Module):
+    """TD3's two Q(s, a) MLPs, 2 hidden layers of ``hidden`` with ReLU; optional parameter-free LayerNorm."""
+
+    def __init__(self, state_dim: int, act_dim: int, hidden: int = 256, layer_norm: bool = False):
+        super().__init__()
+
+        def q_net():
+            layers, width = [], state_dim + act_dim
+            for _ in range(2):
+                layers.append(nn.Linear(width, hidden))
+                if layer_norm:
+                    layers.append(nn.LayerNorm(hidden, elementwise_affine=False))  # no scale, no shift
+                layers.append(nn.ReLU())
+                width = hidden
+            return nn.Sequential(*layers, nn.Linear(hidden, 1))
+
+        self.q1, self.q2 = q_net(), q_net()
+
+    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """states [..., state_dim], actions [..., act_dim] -> (Q1, Q2), each [...]."""
+        x = torch.cat([states, actions], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
+    """Hindsight return relabeling (ODT; kept by ODT+TD3): the RTG tokens become the achieved return-to-go.
+
+    A rollout conditions on g_online minus the rewards received so far (``rollout_rtg``); for
+    training, every step's RTG token is replaced by rtg_scale * sum of the rewards that actually
+    followed it. Paper section 3.1: this breaks the importance ratio pi(a|s,g_actual)/pi_old(a|s,g_online)
+    that GRPO/PPO rely on, which is why GRPO-DT and PPO-DT drop it. ODT and ODT+TD3 have no ratio (a
+    supervised loss, plus a critic that ignores the RTG), so they keep it, as their code does.
+    """
+    trajectory["rtg"] = returns_to_go(trajectory["rewards"], rtg_scale)
+    return trajectory
+
+
+def seed_replay(trajectories: list[dict], replay_size: int) -> list[dict]:
+    """ODT: the replay starts with the ``replay_size`` highest-return offline trajectories, ascending by return.
+
+    The list is a FIFO (``push_fifo``): the oldest, here the worst offline trajectories, leave first.
+    """
+    returns = np.array([float(np.sum(t["rewards"])) for t in trajectories])
+    order = np.argsort(returns, kind="stable")[-replay_size:]
+    return [trajectories[i] for i in order]
+
+
+def push_fifo(replay: list[dict], new: list[dict], replay_size: int) -> list[dict]:
+    """Append new trajectories and keep the newest ``replay_size``."""
+    return (replay + new)[-replay_size:]
+
+
+def with_next_observations(trajectory: dict) -> dict:
+    """Give a trajectory ``next_observations`` if its file has none: obs[t+1], and obs[T-1] for the last step.
+
+    The last step's stand-in only matters for a time-out (a terminal is masked); D4RL MuJoCo files,
+    Minari data, generated stand-ins and online rollouts all carry the real next observations.
+    """
+    if "next_observations" not in trajectory:
+        obs = trajectory["observations"]
+        trajectory["next_observations"] = np.concatenate([obs[1:], obs[-1:]])
+    return trajectory
+
+
+def flatten_replay(trajectories: list[dict], state_mean, state_std, env_id: str) -> dict:
+    """Concatenate trajectories once per iteration into flat arrays (as SegmentBatcher does), plus what TD3 needs.
+
+    Every trajectory carries ``rtg`` (offline: from its rewards; online: hindsight-relabeled).
+    """
+    cat = np.concatenate
+    lengths = np.array([len(t["rewards"]) for t in trajectories])
+    rewards = cat([t["rewards"] for t in trajectories]).astype(np.float32)
+    return {
+        "lengths": lengths,
+        "offsets": cat([[0], np.cumsum(lengths)[:-1]]),
+        "states": ((cat([t["observations"] for t in trajectories]) - state_mean) / state_std).astype(np.float32),
+        "next_states": ((cat([t["next_observations"] for t in trajectories]) - state_mean) / state_std).astype(
+            np.float32
+        ),
+        "actions": cat([t["actions"] for t in trajectories]).astype(np.float32),
+        "rtg": cat([t["rtg"] for t in trajectories]).astype(np.float32),
+        "rewards": rewards,  # raw: the RTG tokens are built from these
+        "critic_rewards": reward_transform(rewards, env_id),
+        "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
+        "timesteps": cat([np.arange(n) for n in lengths]),
+    }
+
+
+def sample_segments(flat: dict, context: int, batch_size: int, rng: np.random.Generator, device) -> dict:
+    """ODT's sampling (p(tau) proportional to length, uniform start, left padding), as SegmentBatcher.sample.
+
+    Returns [B, K, ...] tensors (states, next_states, actions, rtg [B, K, 1], rewards, critic_rewards,
+    terminals, timesteps, mask). The real steps are right-aligned, so position K-1 is always real.
+    """
+    K = context
+    traj = sample_trajectory_indices(flat["lengths"], batch_size, rng)  # [B]
+    length = flat["lengths"][traj]
+    start = rng.integers(0, length)  # [B], uniform in [0, T-1]
+    n_real = np.minimum(K, length - start)  # [B]
+    position = np.arange(K)[None, :]  # [1, K]
+    mask = position >= (K - n_real)[:, None]  # [B, K], padding on the left
+    rows = flat["offsets"][traj, None] + start[:, None] + position - (K - n_real)[:, None]  # [B, K]
+    rows = np.where(mask, rows, 0)
+
+    def gather(key):
+        out = flat[key][rows]  # [B, K, ...]
+        out[~mask] = 0
+        return torch.from_numpy(out).to(device)
+
+    batch = {key: gather(key) for key in ("states", "next_states", "actions", "rewards", "critic_rewards",
+                                          "terminals")}  # fmt: skip
+    batch["rtg"] = gather("rtg")[..., None]  # [B, K, 1]
+    batch["timesteps"] = gather("timesteps").long()
+    batch["mask"] = torch.from_numpy(mask).to(device)
+    return batch
+
+
+def shifted_window(batch: dict, rtg_scale: float) -> dict:
+    """The context window one step later: position t of the result holds step t+1 of the batch's window.
+
+    ODT+TD3's target action for the transition at position t is the target DT's prediction at the
+    newest step of the window that ends one step later, so one forward over this shifted window
+    gives the next action of every position at once. Positions 0..K-2 move left by one; the new
+    last position is the next step of the newest one: its next observation, the RTG token minus
+    rtg_scale * reward (exact for relabeled RTGs), and a zero action token, which the prediction at
+    that state token cannot see (causal mask).
+    """
+    m = batch["mask"]
+    return {
+        "states": torch.cat([batch["states"][:, 1:], batch["next_states"][:, -1:]], 1),  # [B, K, obs]
+        "actions": torch.cat([batch["actions"][:, 1:], torch.zeros_like(batch["actions"][:, -1:])], 1),
+        "rtg": torch.cat([batch["rtg"][:, 1:], batch["rtg"][:, -1:] - rtg_scale * batch["rewards"][:, -1:, None]], 1),
+        "timesteps": torch.cat([batch["timesteps"][:, 1:], batch["timesteps"][:, -1:] + 1], 1),
+        "mask": torch.cat([m[:, 1:], torch.ones_like(m[:, -1:])], 1),
+    }
+
+
+def td3_target(critic_target, next_states, next_actions, rewards, terminals, gamma, policy_noise, noise_clip, noise):
+    """TD3's target y = r + gamma * (1 - done) * min(Q1', Q2')(s', clip(a' + clip(sigma*eps, -c, c), -1, 1)).
+
+    ``noise`` is a standard-normal tensor shaped like ``next_actions`` (drawn by the caller);
+    ``terminals`` marks true terminals only, so a time-out still bootstraps.
+    """
+    smoothing = (policy_noise * noise).clamp(-noise_clip, noise_clip)
+    smoothed = (next_actions + smoothing).clamp(-1.0, 1.0)
+    q1, q2 = critic_target(next_states, smoothed)
+    return rewards + gamma * (1.0 - terminals) * torch.minimum(q1, q2)
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of x [B, K] over the real positions of mask [B, K]."""
+    m = mask.to(x.dtype)
+    return (x * m).sum() / m.sum()
+
+
+def odt_td3_actor_loss(critic, states, pred_actions, target_actions, mask, alpha: float):
+    """ODT+TD3's actor loss: MSE(a_hat, a) + alpha * (-Q1(s, a_hat)), both over every real position.
+
+    states [B, K, obs], pred_actions / target_actions [B, K, act], mask [B, K]. The MSE is the
+    mean over real positions and action dimensions (DT's convention). Returns (loss, mse, q1 mean).
+    """
+    mse = masked_mean(((pred_actions - target_actions) ** 2).mean(-1), mask)
+    if alpha == 0.0:
+        return mse, mse, torch.zeros(())
+    q1 = masked_mean(critic(states, pred_actions)[0], mask)
+    return mse - alpha * q1, mse, q1
+
+
+def polyak(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) target + tau source."""
+    with torch.no_grad():
+        for pt, ps in zip(target.parameters(), source.parameters()):
+            pt.lerp_(ps, tau)
+
+
+@torch.no_grad()
+def collect_trajectories(model, env_id, n, seed, online_rtg, context, state_mean, state_std, rtg_scale, device,
+                         exploration_noise, rng) -> tuple[list[dict], int]:  # fmt: skip
+    """n full exploration trajectories in parallel, conditioned on online_rtg.
+
+    Stochastic DT (ODT): sampled actions. Deterministic DT (ODT+TD3): the action plus N(0, noise^2),
+    clipped to [-1, 1]; the window records the action taken. Each trajectory holds observations,
+    actions, rewards, terminals, next_observations and the RTG tokens it was rolled out with.
+    """
+    model.eval()
+    envs = BatchEnv(env_id, n)
+    obs = envs.reset(seed)
+    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n, float(online_rtg))
+    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
+    rec = [{k: [] for k in ("observations", "actions", "rewards", "terminals", "next_observations", "rollout_rtg")}
+           for _ in range(n)]  # fmt: skip
+    steps = 0
+    while envs.alive.any():
+        alive = np.flatnonzero(envs.alive)
+        if model.cfg.stochastic:
+            action = window.act(model, deterministic=False)[0].cpu().numpy()
+        else:
+            action = window.act(model, deterministic=True)[0].cpu().numpy()
+            action = np.clip(action + exploration_noise * rng.standard_normal(action.shape), -1.0, 1.0)
+        window.push_action(alive, action[alive])
+        next_obs, reward, terminated, _ = envs.step(action)
+        for i in alive:
+            for key, value in (("observations", obs[i]), ("actions", action[i]), ("rewards", reward[i]),
+                               ("terminals", terminated[i]), ("next_observations", next_obs[i]),
+                               ("rollout_rtg", rtg[i] * rtg_scale)):  # fmt: skip
+                rec[i][key].append(value)
+        steps += len(alive)
+        rtg[alive] -= reward[alive]
+        cont = alive[envs.alive[alive]]
+        if len(cont):
+            window.push_step(cont, (next_obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
+        obs = next_obs
+    envs.close()
+    trajectories = []
+    for r in rec:
+        t = {k: np.asarray(v, np.float32) for k, v in r.items()}
+        t["terminals"] = t["terminals"].astype(bool)
+        trajectories.append(t)
+    return trajectories, steps
+
+
+@torch.no_grad()
+def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device):
+    """n_episodes in parallel with the mean (stochastic) or plain (deterministic) action; (returns, lengths)."""
+    model.eval()
+    envs = BatchEnv(env_id, n_episodes)
+    obs = envs.reset(seed)
+    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n_episodes, float(target_return))
+    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
+    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
+    while envs.alive.any():
+        alive = np.flatnonzero(envs.alive)
+        action = window.act(model, deterministic=True)[0].cpu().numpy()
+        window.push_action(alive, action[alive])
+        obs, reward, _, _ = envs.step(action)
+        returns[alive] += reward[alive]
+        lengths[alive] += 1
+        rtg[alive] -= reward[alive]
+        cont = alive[envs.alive[alive]]
+        if len(cont):
+            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
+    envs.close()
+    return returns, lengths
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        args = resolve(args)
+        spec = get_spec(args.env_id)
+        if args.pretrained_path is not None and args.mode != "odt":
+            raise DatasetError("--pretrained-path is for --mode odt (ODT+TD3 pretrains its critic here, with the DT)")
+        if args.pretrained_path is not None and not os.path.exists(args.pretrained_path):
+            raise DatasetError(f"--pretrained-path {args.pretrained_path} does not exist")
+        offline, args.dataset_source = load_trajectories(
+            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed
+        )
+    except DatasetError as e:
+        sys.exit(f"error: {e}")
+
+    # TRY NOT TO MODIFY: seeding, device, run directory
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    rng = np.random.default_rng(args.seed)
+    os.makedirs(args.run_dir, exist_ok=True)
+    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
+    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+    td3 = args.mode == "odt_td3"
+
+    # ALGO LOGIC: the DT (deterministic for ODT+TD3, stochastic for ODT), its fixed state statistics, the critic
+    pre = None
+    if args.pretrained_path is not None:
+        model, pre = load_checkpoint(args.pretrained_path, device)
+        if pre["dataset"] != args.env_id or not model.cfg.stochastic:
+            sys.exit(f"error: {args.pretrained_path} is not a stochastic DT pretrained on {args.env_id}")
+        state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
+        state_std = np.asarray(pre["state_std"], dtype=np.float32)
+        args.rtg_scale = float(pre["rtg_scale"])
+        args.context = int(model.cfg.max_length)
+        args.eval_context = min(args.eval_context, args.context)
+        model.set_dropout(args.dropout)
+    else:
+        state_mean, state_std = state_mean_std(offline)  # fixed for the rest of the run (ODT)
+        cfg = DTConfig(state_dim=spec.obs_dim, act_dim=spec.act_dim, hidden_size=args.hidden_size, n_layer=args.n_layer,
+                       n_head=args.n_head, dropout=args.dropout, max_length=args.context, stochastic=not td3,
+                       max_ep_len=spec.max_episode_steps, init_temperature=args.init_temperature)  # fmt: skip
+        model = DecisionTransformer(cfg).to(device)
+    print("resolved config:", json.dumps(asdict(args)))
+    optimizer = torch_optimizer.Lamb(model.optim_groups(args.weight_decay), lr=args.learning_rate, eps=1e-8)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))
+    temperature_optimizer = torch.optim.Adam([model.log_temperature], lr=args.temperature_lr)
+    target_entropy = -float(spec.act_dim)  # ODT: -dim(A)
+    critic = critic_target = target_model = critic_optimizer = None
+    if td3:
+        critic = TwinCritic(spec.obs_dim, spec.act_dim, args.critic_hidden, critic_uses_layer_norm(args.env_id))
+        critic = critic.to(device)
+        critic_target = copy.deepcopy(critic).requires_grad_(False)
+        target_model = copy.deepcopy(model).requires_grad_(False).eval()  # Polyak copy of the DT
+        critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr,
+                                             weight_decay=args.critic_weight_decay)  # fmt: skip
+    for t in offline:  # offline RTG tokens come from the data's own rewards
+        with_next_observations(t)
+        t["rtg"] = returns_to_go(t["rewards"], args.rtg_scale)
+    replay = seed_replay(offline, args.replay_size)
+    start_iter, env_steps, n_episodes, n_updates = 0, 0, 0, 0
+
+    # TRY NOT TO MODIFY: resume (replay, critic, targets, optimizers, RNG and counters included)
+    resumed = args.resume and os.path.exists(run_ckpt)
+    if resumed:
+        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+        model.load_state_dict(ck["model_state"])
+        optimizer.load_state_dict(ck["optimizer"])
+        scheduler.load_state_dict(ck["scheduler"])
+        temperature_optimizer.load_state_dict(ck["temperature_optimizer"])
+        if td3:
+            critic.load_state_dict(ck["critic_state"])
+            critic_target.load_state_dict(ck["critic_target_state"])
+            target_model.load_state_dict(ck["target_model_state"])
+            critic_optimizer.load_state_dict(ck["critic_optimizer"])
+        replay = ck["replay"]
+        start_iter, env_steps, n_episodes, n_updates = (
+            ck["iteration"],
+            ck["env_steps"],
+            ck["n_episodes"],
+            ck["n_updates"],
+        )
+        rng.bit_generator.state = ck["numpy_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        print(f"resumed from {run_ckpt} at iteration {start_iter}")
+        if os.path.exists(metrics_path):
+            with open(metrics_path) as f:
+                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
+            with open(metrics_path, "w") as f:
+                f.writelines(kept)
+    elif os.path.exists(metrics_path):
+        os.remove(metrics_path)
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
+                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
+
+    def log(row: dict) -> None:
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if args.track:
+            wandb.log(row, step=row["iteration"])
+
+    def save(iteration: int) -> None:
+        save_checkpoint(
+            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+            eval_rtg=args.eval_rtg, eval_context=args.eval_context, dataset=args.env_id,
+            dataset_source=args.dataset_source, args=asdict(args), mode=args.mode, iteration=iteration,
+            env_steps=env_steps, n_episodes=n_episodes, n_updates=n_updates, optimizer=optimizer.state_dict(),
+            scheduler=scheduler.state_dict(), temperature_optimizer=temperature_optimizer.state_dict(),
+            critic_state=critic.state_dict() if td3 else None,
+            critic_target_state=critic_target.state_dict() if td3 else None,
+            target_model_state=target_model.state_dict() if td3 else None,
+            critic_optimizer=critic_optimizer.state_dict() if td3 else None,
+            replay=replay, numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+        )  # fmt: skip
+
+    def run_eval() -> tuple[np.ndarray, np.ndarray]:
+        return evaluate(model, args.env_id, args.eval_episodes, args.eval_rtg, args.eval_context, state_mean,
+                        state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device)  # fmt: skip
+
+    # ALGO LOGIC: one block of updates: critic and actor steps interleaved (ODT+TD3), or actor steps only (ODT)
+    def train_steps(flat: dict, n_critic: int, n_actor: int, alpha: float) -> dict:
+        global n_updates
+        stats = {k: [] for k in ("critic_loss", "q1", "actor_loss", "mse", "nll", "entropy", "temperature")}
+        model.train()
+        n_actor_done = 0
+        for i in range(max(n_critic, n_actor) if td3 else n_actor):
+            batch = sample_segments(flat, args.context, args.batch_size, rng, device)
+            mask = batch["mask"]  # [B, K] True on real steps
+            if td3 and i < n_critic:
+                # TD3 critic step on every real position; the target action comes from the target DT
+                # on the window shifted one step (the segment's next step)
+                with torch.no_grad():
+                    nxt = shifted_window(batch, args.rtg_scale)
+                    next_actions = target_model(nxt["states"], nxt["actions"], nxt["rtg"], nxt["timesteps"],
+                                                nxt["mask"])  # [B, K, act]  # fmt: skip
+                    y = td3_target(critic_target, nxt["states"], next_actions, batch["critic_rewards"],
+                                   batch["terminals"], args.gamma, args.policy_noise, args.noise_clip,
+                                   torch.randn_like(next_actions))  # fmt: skip
+                q1, q2 = critic(batch["states"], batch["actions"])  # [B, K] each
+                critic_loss = masked_mean((q1 - y) ** 2 + (q2 - y) ** 2, mask)
+                critic_optimizer.zero_grad(set_to_none=True)
+                critic_loss.backward()
+                critic_optimizer.step()
+                stats["critic_loss"].append(critic_loss.item())
+                stats["q1"].append(float(masked_mean(q1.detach(), mask)))
+                # actor steps spread evenly among the critic steps (600:300 = one actor step every 2)
+                if (i + 1) * n_actor // n_critic <= n_actor_done:
+                    continue
+            if n_actor_done >= n_actor:
+                continue
+            if td3:
+                pred = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)  # [B, K, act]
+                critic.requires_grad_(False)  # the actor loss moves only the DT
+                loss, mse, _ = odt_td3_actor_loss(critic, batch["states"], pred, batch["actions"], mask, alpha)
+                critic.requires_grad_(True)
+                stats["mse"].append(mse.item())
+            else:
+                # ODT: mean log-likelihood of the replay actions and a 1-sample entropy estimate, over real steps
+                mu, log_std = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)
+                log_likelihood = masked_mean(tanh_gaussian_log_prob(mu, log_std, batch["actions"]), mask)
+                entropy = masked_mean(tanh_gaussian_entropy(mu, log_std), mask)
+                temperature = model.temperature
+                loss = -(log_likelihood + temperature.detach() * entropy)
+                stats["nll"].append(-log_likelihood.item())
+                stats["entropy"].append(entropy.item())
+                stats["temperature"].append(temperature.item())
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            if td3:
+                polyak(target_model, model, args.tau)
+                polyak(critic_target, critic, args.tau)
+            else:  # ODT's dual step: the temperature rises while H < -dim(A) and falls while H > -dim(A)
+                temperature_loss = temperature * (entropy - target_entropy).detach()
+                temperature_optimizer.zero_grad(set_to_none=True)
+                temperature_loss.backward()
+                temperature_optimizer.step()
+            stats["actor_loss"].append(loss.item())
+            n_actor_done += 1
+            n_updates += 1
+        return {f"train/{k}": float(np.mean(v)) for k, v in stats.items() if v}
+
+    # ALGO LOGIC: offline pretraining (ODT+TD3: the critic too), unless resuming or given a pretrain_dt.py checkpoint
+    if not resumed:
+        t0 = time.time()
+        if args.pretrained_path is None:
+            flat = flatten_replay(offline, state_mean, state_std, args.env_id)
+            ratio = args.critic_steps / max(args.actor_steps, 1)  # critic steps per actor step, as online
+            done = 0
+            while done < args.pretrain_updates:
+                chunk = min(args.log_every, args.pretrain_updates - done)
+                pstats = train_steps(flat, round(chunk * ratio) if td3 else 0, chunk, args.pretrain_alpha)
+                done += chunk
+                print(f"pretrain {done}/{args.pretrain_updates}  " + "  ".join(
+                    f"{k[6:]} {v:.4f}" for k, v in pstats.items()) + f"  ({time.time() - t0:.0f}s)")  # fmt: skip
+            del flat
+        returns, lengths = run_eval()
+        score = spec.normalized_score(returns)
+        print(f"pretrained policy: normalized score {score.mean():.2f}, return {returns.mean():.1f}")
+        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
+             "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+             "eval/length": float(lengths.mean()), "time/pretrain": time.time() - t0})  # fmt: skip
+        save(0)
+
+    for iteration in range(start_iter + 1, args.iterations + 1):
+        times = {}
+
+        # ALGO LOGIC: exploration rollouts at online_rtg, rounds until at least min_env_steps new steps
+        t0 = time.time()
+        new_trajs, steps = [], 0
+        while steps == 0 or steps < args.min_env_steps:
+            seed = args.seed * ROLLOUT_SEED_STRIDE + n_episodes
+            trajs, s = collect_trajectories(model, args.env_id, args.rollout_envs, seed, args.online_rtg,
+                                            args.eval_context, state_mean, state_std, args.rtg_scale, device,
+                                            args.exploration_noise, rng)  # fmt: skip
+            new_trajs += trajs
+            steps += s
+            n_episodes += len(trajs)
+        # Hindsight return relabeling (ODT; ODT+TD3 keeps it), the step paper section 3.1 removes for GRPO/PPO
+        new_trajs = [hindsight_relabel(t, args.rtg_scale) for t in new_trajs]
+        replay = push_fifo(replay, new_trajs, args.replay_size)
+        env_steps += steps
+        times["rollouts"] = time.time() - t0
+
+        # ALGO LOGIC: updates on length-proportional samples of the replay
+        t0 = time.time()
+        flat = flatten_replay(replay, state_mean, state_std, args.env_id)
+        stats = train_steps(flat, args.critic_steps if td3 else 0, args.actor_steps, args.alpha)
+        times["updates"] = time.time() - t0
+
+        # TRY NOT TO MODIFY: evaluation, logging and checkpoints
+        row = {"iteration": iteration, "env_steps": env_steps,
+               "rollout/return": float(np.mean([t["rewards"].sum() for t in new_trajs])),
+               "rollout/length": float(np.mean([len(t["rewards"]) for t in new_trajs])),
+               "rollout/trajectories": len(new_trajs), "replay/trajectories": len(replay),
+               "replay/steps": int(flat["lengths"].sum()), **stats}  # fmt: skip
+        if iteration % args.eval_every == 0 or iteration == args.iterations:
+            t0 = time.time()
+            returns, lengths = run_eval()
+            times["eval"] = time.time() - t0
+            score = spec.normalized_score(returns)
+            row.update({"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
+                        "eval/return": float(returns.mean()), "eval/length": float(lengths.mean())})  # fmt: skip
+        row.update({f"time/{k}": v for k, v in times.items()})
+        log(row)
+        print(
+            f"iter {iteration}/{args.iterations}  score {row.get('eval/normalized_score', float('nan')):6.2f}  "
+            f"return {row.get('eval/return', float('nan')):8.1f}  env_steps {env_steps}  "
+            f"rollout {row['rollout/return']:7.1f} ({len(new_trajs)} traj)  "
+            + ("  ".join(f"{k[6:]} {v:.4f}" for k, v in stats.items()))
+            + "  time "
+            + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
+        )
+        if iteration % args.save_every == 0 or iteration == args.iterations:
+            save(iteration)
+    print(f"checkpoint: {run_ckpt}")
+    if args.track:
+        wandb.finish()

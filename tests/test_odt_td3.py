@@ -1,0 +1,293 @@
+"""ODT+TD3 / ODT (odt_td3.py): the pieces with values that can fail, and resumable end-to-end runs."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+import odt_td3
+from common.envs import DATASETS
+from common.model import DecisionTransformer, DTConfig, save_checkpoint
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ---- hindsight return relabeling (ODT; paper section 3.1) -------------------------------------
+
+
+def test_hindsight_relabel_uses_the_realised_rewards_and_the_scale():
+    traj = {"rewards": np.array([1.0, 2.0, 3.0], np.float32), "rollout_rtg": np.array([3.6, 3.599, 3.597])}
+    odt_td3.hindsight_relabel(traj, rtg_scale=0.5)
+    # achieved return-to-go: 6, 5, 3, times 0.5
+    np.testing.assert_allclose(traj["rtg"], [3.0, 2.5, 1.5])
+    # the tokens the rollout conditioned on are kept apart and are not what training sees
+    assert not np.allclose(traj["rtg"], traj["rollout_rtg"])
+
+
+def test_collected_trajectories_record_the_online_rtg_tokens_then_relabel():
+    torch.manual_seed(0)
+    model = DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=2))
+    mean, std = np.zeros(11, np.float32), np.ones(11, np.float32)
+    trajs, steps = odt_td3.collect_trajectories(model, "hopper-random-v2", 2, 7, 3600.0, 2, mean, std, 1e-3, "cpu",
+                                                0.1, np.random.default_rng(0))  # fmt: skip
+    assert steps == sum(len(t["rewards"]) for t in trajs)
+    for t in trajs:
+        r = t["rewards"].astype(np.float64)
+        # rollout tokens: g_online minus the rewards so far, scaled
+        expected = 1e-3 * (3600.0 - np.concatenate([[0.0], np.cumsum(r)[:-1]]))
+        np.testing.assert_allclose(t["rollout_rtg"], expected, rtol=1e-5)
+        np.testing.assert_array_equal(t["observations"][1:], t["next_observations"][:-1])
+        odt_td3.hindsight_relabel(t, 1e-3)
+        np.testing.assert_allclose(t["rtg"], 1e-3 * np.cumsum(r[::-1])[::-1], rtol=1e-5)
+        assert t["rtg"][-1] == pytest.approx(1e-3 * r[-1], rel=1e-5)
+
+
+# ---- the actor loss MSE + alpha * (-Q1) --------------------------------------------------------
+
+
+class ToyCritic(nn.Module):
+    """Q1(s, a) = sum(s) + 2 sum(a), Q2 = Q1 + 1."""
+
+    def forward(self, s, a):
+        q1 = s.sum(-1) + 2.0 * a.sum(-1)
+        return q1, q1 + 1.0
+
+
+def test_actor_loss_hand_computed():
+    states = torch.tensor([[[0.0], [1.0], [2.0]]])  # [B=1, K=3, 1]
+    pred = torch.tensor([[[9.0, 9.0], [0.5, 0.0], [0.0, 1.0]]])  # first position is padding
+    target = torch.tensor([[[0.0, 0.0], [0.0, 0.0], [1.0, 1.0]]])
+    mask = torch.tensor([[False, True, True]])
+    loss, mse, q1 = odt_td3.odt_td3_actor_loss(ToyCritic(), states, pred, target, mask, alpha=0.1)
+    # MSE over real positions and action dims: ((0.25 + 0) / 2 + (1 + 0) / 2) / 2 = 0.3125
+    assert mse.item() == pytest.approx(0.3125)
+    # Q1 at the real positions: 1 + 2 * 0.5 = 2, 2 + 2 * 1 = 4; mean 3
+    assert q1.item() == pytest.approx(3.0)
+    assert loss.item() == pytest.approx(0.3125 - 0.1 * 3.0)
+    loss0, _, _ = odt_td3.odt_td3_actor_loss(ToyCritic(), states, pred, target, mask, alpha=0.0)
+    assert loss0.item() == pytest.approx(0.3125)
+
+
+def test_actor_loss_gradient_pushes_actions_up_the_critic():
+    pred = torch.zeros(1, 1, 2, requires_grad=True)
+    loss, _, _ = odt_td3.odt_td3_actor_loss(ToyCritic(), torch.zeros(1, 1, 1), pred, torch.zeros(1, 1, 2),
+                                            torch.ones(1, 1, dtype=torch.bool), alpha=0.5)  # fmt: skip
+    loss.backward()
+    np.testing.assert_allclose(pred.grad.numpy().ravel(), [-1.0, -1.0])  # d/da (-0.5 * 2 a), MSE grad 0 at a = 0
+
+
+# ---- the TD3 target on the window shifted one step ---------------------------------------------
+
+
+def test_shifted_window_is_the_next_step():
+    B, K = 1, 3
+    batch = {
+        "states": torch.tensor([[[0.0], [1.0], [2.0]]]),
+        "next_states": torch.tensor([[[1.0], [2.0], [3.0]]]),
+        "actions": torch.tensor([[[10.0], [11.0], [12.0]]]),
+        "rtg": torch.tensor([[[0.9], [0.8], [0.5]]]),
+        "rewards": torch.tensor([[100.0, 300.0, 200.0]]),
+        "timesteps": torch.tensor([[4, 5, 6]]),
+        "mask": torch.tensor([[False, True, True]]),
+    }
+    nxt = odt_td3.shifted_window(batch, rtg_scale=1e-3)
+    assert nxt["states"].shape == (B, K, 1)
+    np.testing.assert_allclose(nxt["states"].ravel(), [1.0, 2.0, 3.0])  # last = next obs of the newest step
+    np.testing.assert_allclose(nxt["actions"].ravel(), [11.0, 12.0, 0.0])
+    np.testing.assert_allclose(nxt["rtg"].ravel(), [0.8, 0.5, 0.5 - 0.2], rtol=1e-6)
+    assert nxt["timesteps"].tolist() == [[5, 6, 7]]
+    assert nxt["mask"].tolist() == [[True, True, True]]
+
+
+def test_td3_target_smoothing_clip_min_of_twins_and_done_mask():
+    class Twin(nn.Module):
+        def forward(self, s, a):  # Q1 = 10 a, Q2 = 10 a + s: the min is Q1 where s > 0
+            q = 10.0 * a.sum(-1)
+            return q, q + s.sum(-1)
+
+    next_states = torch.tensor([[1.0], [-1.0], [1.0], [1.0]])
+    next_actions = torch.tensor([[0.0], [0.0], [0.95], [0.0]])
+    noise = torch.tensor([[10.0], [0.5], [1.0], [-10.0]])  # 0.2 * noise: 2 -> clip 0.5, 0.1, 0.2, -2 -> -0.5
+    rewards = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    terminals = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    y = odt_td3.td3_target(Twin(), next_states, next_actions, rewards, terminals, 0.9, 0.2, 0.5, noise)
+    # row 0: a' = 0.5 (clipped noise), min(5, 6) = 5 -> 1 + 0.9 * 5
+    # row 1: a' = 0.1, min(1, 0) = 0 (Q2 is lower) -> 1
+    # row 2: a' = clip(0.95 + 0.2, -1, 1) = 1, min(10, 11) -> 1 + 9
+    # row 3: terminal -> 1
+    np.testing.assert_allclose(y.numpy(), [1 + 0.9 * 5, 1.0, 10.0, 1.0], rtol=1e-6)
+
+
+def test_critic_step_targets_come_from_the_target_dt_on_the_shifted_window():
+    """The target DT's prediction at position t of the shifted window is its action for step t+1."""
+    torch.manual_seed(0)
+    model = DecisionTransformer(DTConfig(2, 1, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=3,
+                                         stochastic=False)).eval()  # fmt: skip
+    traj = {"observations": np.arange(10, dtype=np.float32).reshape(5, 2), "actions": np.zeros((5, 1), np.float32),
+            "rewards": np.ones(5, np.float32), "terminals": np.zeros(5, bool)}  # fmt: skip
+    traj = odt_td3.hindsight_relabel(odt_td3.with_next_observations(traj), 0.1)
+    flat = odt_td3.flatten_replay([traj], np.zeros(2, np.float32), np.ones(2, np.float32), "hopper-random-v2")
+    full = {k: torch.as_tensor(v)[None] for k, v in flat.items() if k in ("states", "actions", "rtg", "timesteps")}
+    full["rtg"] = full["rtg"][..., None]
+    # the window of steps 0..2 and its shift; the latter must predict what the window ending at step 3 predicts
+    window = {k: v[:, 0:3] for k, v in full.items()}
+    window.update(
+        next_states=torch.as_tensor(flat["next_states"])[None, 0:3],
+        rewards=torch.as_tensor(flat["rewards"])[None, 0:3],
+        mask=torch.ones(1, 3, dtype=torch.bool),
+    )
+    nxt = odt_td3.shifted_window(window, 0.1)
+    with torch.no_grad():
+        a_shift = model(nxt["states"], nxt["actions"], nxt["rtg"], nxt["timesteps"], nxt["mask"])
+        a_direct = model(full["states"][:, 1:4], full["actions"][:, 1:4], full["rtg"][:, 1:4])
+    torch.testing.assert_close(a_shift[:, -1], a_direct[:, -1])
+
+
+# ---- per-environment settings ------------------------------------------------------------------
+
+
+def test_layer_norm_off_on_mujoco_on_elsewhere_and_parameter_free():
+    assert not odt_td3.critic_uses_layer_norm("hopper-random-v2")
+    assert not odt_td3.critic_uses_layer_norm("ant-medium-v2")
+    assert odt_td3.critic_uses_layer_norm("door-human-v1") and odt_td3.critic_uses_layer_norm("antmaze-umaze-v2")
+    plain = odt_td3.TwinCritic(11, 3, 256, odt_td3.critic_uses_layer_norm("hopper-random-v2"))
+    assert not any(isinstance(m, nn.LayerNorm) for m in plain.modules())
+    normed = odt_td3.TwinCritic(39, 28, 256, odt_td3.critic_uses_layer_norm("door-human-v1"))
+    lns = [m for m in normed.modules() if isinstance(m, nn.LayerNorm)]
+    assert len(lns) == 4  # 2 hidden layers x 2 Q networks
+    assert all(sum(p.numel() for p in ln.parameters()) == 0 for ln in lns)
+    # the same weights: LayerNorm changes the function
+    n_plain = sum(p.numel() for p in odt_td3.TwinCritic(39, 28, 256, False).parameters())
+    assert sum(p.numel() for p in normed.parameters()) == n_plain
+
+
+def test_reward_transforms_per_family():
+    r = np.array([0.0, 1.0, 200.0], np.float32)
+    np.testing.assert_allclose(odt_td3.reward_transform(r, "hammer-human-v1"), [0.0, 0.001, 0.2])
+    np.testing.assert_allclose(odt_td3.reward_transform(r, "pen-cloned-v1"), [0.0, 0.01, 2.0])
+    np.testing.assert_allclose(odt_td3.reward_transform(r, "door-human-v1"), [0.0, 0.01, 2.0])
+    np.testing.assert_allclose(odt_td3.reward_transform(r, "antmaze-umaze-v2"), [-1.0, 0.0, 199.0])
+    np.testing.assert_allclose(odt_td3.reward_transform(r, "hopper-random-v2"), r)
+
+
+def test_presets_and_mode_switches():
+    a = odt_td3.resolve(odt_td3.Args(env_id="hopper-random-v2"))
+    assert (a.eval_rtg, a.online_rtg, a.context, a.eval_context, a.min_env_steps) == (3600, 7200, 20, 5, 1000)
+    assert (a.alpha, a.pretrain_alpha, a.critic_lr, a.gamma, a.rtg_scale) == (0.1, 0.0, 1e-3, 0.99, 1e-3)
+    m = odt_td3.resolve(odt_td3.Args(env_id="antmaze-umaze-v2"))
+    assert (m.gamma, m.critic_lr, m.pretrain_alpha, m.rtg_scale, m.min_env_steps) == (0.998, 2e-4, 0.1, 1.0, 0)
+    o = odt_td3.resolve(odt_td3.Args(env_id="antmaze-umaze-v2", mode="odt"))
+    assert (o.alpha, o.pretrain_alpha, o.exp_name) == (0.0, 0.0, "odt")
+    assert odt_td3.resolve(odt_td3.Args(env_id="hopper-medium-v2", eval_rtg=1000)).eval_rtg == 1000
+    assert odt_td3.resolve(odt_td3.Args(env_id="door-human-v1")).critic_lr == 2e-4
+    assert set(odt_td3.PRESETS) == set(DATASETS)
+
+
+# ---- the replay ----------------------------------------------------------------------------------
+
+
+def traj_with_return(ret, n=2):
+    return {"rewards": np.full(n, ret / n, np.float32), "id": ret}
+
+
+def test_replay_is_seeded_with_the_best_offline_trajectories_then_fifo():
+    offline = [traj_with_return(r) for r in (5.0, 1.0, 9.0, 3.0, 7.0)]
+    replay = odt_td3.seed_replay(offline, 3)
+    assert [t["id"] for t in replay] == [5.0, 7.0, 9.0]  # the top 3, ascending: the worst leaves first
+    replay = odt_td3.push_fifo(replay, [traj_with_return(-1.0), traj_with_return(-2.0)], 3)
+    assert [t["id"] for t in replay] == [9.0, -1.0, -2.0]
+    assert len(odt_td3.seed_replay(offline, 10)) == 5
+
+
+def test_sampling_is_length_proportional_and_right_aligned():
+    trajs = []
+    for n in (10, 30, 60):
+        t = {"observations": np.full((n, 1), n, np.float32), "actions": np.zeros((n, 1), np.float32),
+             "rewards": np.ones(n, np.float32), "terminals": np.zeros(n, bool)}  # fmt: skip
+        trajs.append(odt_td3.hindsight_relabel(odt_td3.with_next_observations(t), 1.0))
+    flat = odt_td3.flatten_replay(trajs, np.zeros(1, np.float32), np.ones(1, np.float32), "hopper-random-v2")
+    batch = odt_td3.sample_segments(flat, 4, 20000, np.random.default_rng(0), "cpu")
+    assert batch["mask"][:, -1].all()  # the newest position is always a real step
+    owner = batch["states"][:, -1, 0].numpy()
+    frac = [(owner == n).mean() for n in (10, 30, 60)]
+    np.testing.assert_allclose(frac, [0.1, 0.3, 0.6], atol=0.01)
+    # relabeled RTG at the newest position = steps left in the trajectory (reward 1, scale 1)
+    t_last = batch["timesteps"][:, -1].numpy()
+    np.testing.assert_allclose(batch["rtg"][:, -1, 0].numpy(), owner - t_last)
+
+
+# ---- end to end: both modes, metrics rows, resume ------------------------------------------------
+
+TINY = ["--env-id", "hopper-random-v2", "--generated-steps", "2000", "--hidden-size", "16", "--n-layer", "1",
+        "--n-head", "1", "--batch-size", "8", "--context", "5", "--pretrain-updates", "4", "--log-every", "2",
+        "--critic-steps", "4", "--actor-steps", "2", "--eval-episodes", "2", "--min-env-steps", "40",
+        "--replay-size", "50", "--warmup-steps", "10", "--no-cuda"]  # fmt: skip
+
+
+def run_script(extra, run_dir, cache):
+    env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, os.path.join(ROOT, "odt_td3.py"), *TINY, "--run-dir", str(run_dir), *extra]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [json.loads(r) for r in f], out.stdout
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One PUREDT_CACHE_DIR for these runs (the generated dataset is made once), never the real cache."""
+    return tmp_path_factory.mktemp("puredt_cache")
+
+
+def test_odt_mode_end_to_end(tmp_path, cache):
+    rows, stdout = run_script(["--mode", "odt", "--iterations", "2"], tmp_path / "odt", cache)
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    assert all(np.isfinite(r["eval/normalized_score"]) for r in rows)
+    assert rows[2]["env_steps"] > rows[1]["env_steps"] >= 40  # at least min_env_steps per iteration
+    assert "train/critic_loss" not in rows[2] and np.isfinite(rows[2]["train/nll"])
+    assert 0 < rows[2]["train/temperature"] < 1 and "iter 2/2" in stdout
+    assert (cache / "generated").is_dir()  # the tmp cache, not the real one, holds the generated data
+
+
+def test_odt_td3_end_to_end_and_resume_gives_the_same_numbers(tmp_path, cache):
+    full, stdout = run_script(["--iterations", "3"], tmp_path / "full", cache)
+    assert [r["iteration"] for r in full] == [0, 1, 2, 3]
+    assert all(np.isfinite(r["eval/normalized_score"]) for r in full)
+    assert all(r["env_steps"] >= 40 * r["iteration"] for r in full)  # at least min_env_steps per iteration
+    assert full[3]["env_steps"] > full[2]["env_steps"] > full[1]["env_steps"] > 0
+    assert np.isfinite(full[3]["train/critic_loss"]) and np.isfinite(full[3]["train/mse"])
+    assert "iter 3/3" in stdout
+    # a 2-iteration run (the smoke run of this mode) interrupted there (checkpoint every iteration), resumed to 3
+    part, _ = run_script(["--iterations", "2", "--save-every", "1"], tmp_path / "part", cache)
+    assert [r["iteration"] for r in part] == [0, 1, 2]
+    resumed, out = run_script(["--iterations", "3", "--resume"], tmp_path / "part", cache)
+    assert "resumed from" in out and "pretrain " not in out
+    assert [r["iteration"] for r in resumed] == [0, 1, 2, 3]
+    # Rollouts continue exactly; the weights agree to float rounding (MKL results depend on memory alignment).
+    for a, b in zip(full, resumed):
+        assert a["env_steps"] == b["env_steps"]
+        assert a["eval/normalized_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-5)
+        if "train/actor_loss" in a:
+            assert a["train/actor_loss"] == pytest.approx(b["train/actor_loss"], rel=1e-4)
+            assert a["train/critic_loss"] == pytest.approx(b["train/critic_loss"], rel=1e-4)
+
+
+def test_odt_mode_finetunes_a_pretrain_dt_checkpoint(tmp_path, cache):
+    torch.manual_seed(0)
+    cfg = DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.1, max_length=5, init_temperature=0.1)
+    path = str(tmp_path / "pre.pt")
+    save_checkpoint(path, DecisionTransformer(cfg), state_mean=np.zeros(11, np.float32),
+                    state_std=np.ones(11, np.float32), rtg_scale=1e-3, eval_rtg=3600, eval_context=1,
+                    dataset="hopper-random-v2", dataset_source="test", finished=True)  # fmt: skip
+    rows, stdout = run_script(["--mode", "odt", "--iterations", "1", "--pretrained-path", path], tmp_path / "ft", cache)
+    assert [r["iteration"] for r in rows] == [0, 1] and "pretrain " not in stdout
+    # the run's checkpoint is the loaded model, finetuned: same shape, other weights
+    ck = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=False)
+    assert ck["model_config"]["hidden_size"] == 16 and ck["mode"] == "odt"
+    before = torch.load(path, weights_only=False)["model_state"]["action_head.weight"]
+    assert not torch.equal(before, ck["model_state"]["action_head.weight"])
