@@ -336,11 +336,15 @@ def rollout(model, envs, window, obs, rtg, n_steps, n_sampled, gamma, state_mean
             rec["obs"].append(obs.copy())
             if record_snapshots:  # {environment index: snapshot} of the state before this step's action
                 rec["snapshots"].append(dict(zip(alive.tolist(), envs.snapshots(alive))))
-        action, logp, _, _ = window.act(model, deterministic=not sampled, amp=bf16)
-        action = action.cpu().numpy()
+        # forward only the environments still alive (early in training most Hopper groups fall)
+        alive_action, alive_logp, _, _ = window.act(model, deterministic=not sampled, amp=bf16, rows=alive)
+        action = np.zeros((n, window.actions.shape[-1]), dtype=np.float32)
+        action[alive] = alive_action.cpu().numpy()
         if sampled:
+            logp = np.zeros(n, dtype=np.float32)
+            logp[alive] = alive_logp.cpu().numpy()
             rec["actions"].append(action)
-            rec["logp"].append(logp.cpu().numpy())
+            rec["logp"].append(logp)
         window.push_action(alive, action[alive])
         was_alive = envs.alive.copy()
         obs, reward, _, _ = envs.step(action)  # finished environments are not stepped

@@ -96,7 +96,7 @@ def bench_ours(spec, args, model, num_workers):
     window = ContextWindow(len(snaps), 1, spec.obs_dim, spec.act_dim)
     window.start(np.arange(len(snaps)), np.zeros((len(snaps), spec.obs_dim)), np.zeros(len(snaps)))
     t0 = time.perf_counter()
-    for t in range(args.steps):
+    for t in range(args.steps):  # the same number of forwards on full batches: an upper bound
         window.act(model, deterministic=t >= args.l_traj)
     t_forward = time.perf_counter() - t0
     envs.close()
@@ -116,6 +116,31 @@ def bench_sync(spec, args, model):
     elapsed = time.perf_counter() - t0
     envs.close()
     return args.n_envs * args.steps, elapsed
+
+
+def bench_env_only(args, kind: str, num_workers: int = 0):
+    """The environment layer alone, random actions: our BatchEnv (alive mask) or SyncVectorEnv."""
+    rng = np.random.default_rng(args.seed)
+    actions = rng.uniform(-1, 1, (args.steps, args.n_envs, get_spec(args.env_id).act_dim))
+    if kind == "ours":
+        envs = BatchEnv(args.env_id, args.n_envs, num_workers=num_workers)
+        envs.reset(args.seed)
+        t0, steps = time.perf_counter(), 0
+        for t in range(args.steps):
+            steps += int(envs.alive.sum())
+            envs.step(actions[t])
+            if not envs.alive.any():
+                envs.reset(args.seed + t)
+        elapsed = time.perf_counter() - t0
+    else:
+        envs = gym.vector.SyncVectorEnv([lambda: make_env(args.env_id) for _ in range(args.n_envs)])
+        envs.reset(seed=args.seed)
+        t0, steps = time.perf_counter(), args.n_envs * args.steps
+        for t in range(args.steps):
+            envs.step(actions[t])
+        elapsed = time.perf_counter() - t0
+    envs.close()
+    return steps, elapsed
 
 
 def bench_mj_step(args):
@@ -164,18 +189,30 @@ if __name__ == "__main__":
     results["ours (in-process)"] = steps / t
     print(
         f"ours, in-process: {steps} env steps in {t:.2f}s; restore {split['restore']:.3f}s, "
-        f"policy forwards alone {split['policy_forward']:.2f}s ({100 * split['policy_forward'] / t:.0f}%)"
+        f"{args.steps} full-batch policy forwards alone {split['policy_forward']:.2f}s (an upper bound)"
     )
     if args.num_workers:
         steps, t, _ = bench_ours(spec, args, model, args.num_workers)
         results[f"ours ({args.num_workers} workers)"] = steps / t
     steps, t = bench_sync(spec, args, model)
     results["gymnasium SyncVectorEnv + same policy"] = steps / t
-    steps, t = bench_mj_step(args)
-    results["raw mujoco.mj_step (no policy, floor)"] = steps / t
     base = results["gymnasium SyncVectorEnv + same policy"]
-    print(f"\n{'method':42s} {'env steps/s':>12s} {'vs SyncVectorEnv':>17s}")
+    print(f"\nwith the policy          {'env steps/s':>12s} {'vs SyncVectorEnv':>17s}")
     for name, sps in results.items():
+        print(f"{name:42s} {sps:12.0f} {sps / base:16.2f}x")
+    env_only = {}
+    steps, t = bench_env_only(args, "ours")
+    env_only["ours: BatchEnv (in-process)"] = steps / t
+    if args.num_workers:
+        steps, t = bench_env_only(args, "ours", args.num_workers)
+        env_only[f"ours: BatchEnv ({args.num_workers} workers)"] = steps / t
+    steps, t = bench_env_only(args, "sync")
+    env_only["gymnasium SyncVectorEnv"] = steps / t
+    steps, t = bench_mj_step(args)
+    env_only["raw mujoco.mj_step loop (floor)"] = steps / t
+    base = env_only["gymnasium SyncVectorEnv"]
+    print(f"\nenvironments alone, random actions {'env steps/s':>8s} {'vs SyncVectorEnv':>17s}")
+    for name, sps in env_only.items():
         print(f"{name:42s} {sps:12.0f} {sps / base:16.2f}x")
     if args.grpo_iterations:
         split = grpo_phase_split(args)

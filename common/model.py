@@ -358,15 +358,21 @@ class ContextWindow:
             getattr(self, k)[idx] = torch.as_tensor(v, device=self.device)
 
     @torch.no_grad()
-    def act(self, model: DecisionTransformer, deterministic: bool, amp: bool = False, generator=None):
-        """One forward for all N rows; returns (action [N, act_dim], log_prob [N] or None, mu, log_std).
+    def act(self, model: DecisionTransformer, deterministic: bool, amp: bool = False, generator=None, rows=None):
+        """One forward for all N rows (or only ``rows``, e.g. the environments still alive).
 
+        Returns (action [R, act_dim], log_prob [R] or None, mu, log_std) for the R rows asked for.
         Only the newest step's prediction is used. With ``amp`` the forward runs under bf16 autocast
         and the outputs are cast back to float32 before sampling.
         """
-        mask = self.mask if not bool(self.mask.all()) else None
+        bufs = (self.states, self.actions, self.rtg, self.timesteps, self.mask)
+        if rows is not None:
+            idx = torch.as_tensor(rows, device=self.device, dtype=torch.long)
+            bufs = tuple(b[idx] for b in bufs)
+        states, actions, rtg, timesteps, mask = bufs
+        mask = mask if not bool(mask.all()) else None
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp):
-            out = model(self.states, self.actions, self.rtg, self.timesteps, mask)
+            out = model(states, actions, rtg, timesteps, mask)
         if not model.cfg.stochastic:
             return out[:, -1].float(), None, None, None
         mu, log_std = out[0][:, -1].float(), out[1][:, -1].float()

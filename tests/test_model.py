@@ -185,6 +185,8 @@ def test_context_window_matches_a_full_forward():
         win.push_action([0, 1], a[:, t])
         if t + 1 < T:
             win.push_step([0, 1], s[:, t + 1], r[:, t + 1, 0])
+    # forwarding a subset of rows gives those rows' predictions of the full forward
+    torch.testing.assert_close(win.act(model, True, rows=[1])[2], win.act(model, True)[2][1:])
     rows = win.get_rows([1])
     win2 = ContextWindow(1, c, 5, 3)
     win2.set_rows([0], rows)
