@@ -710,6 +710,7 @@ if __name__ == "__main__":
         # TRY NOT TO MODIFY: logging and checkpoints
         row = {"iteration": iteration, "env_steps": env_steps, "eval/normalized_score": float(score.mean()),
                "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+               "eval/length": eval_steps / args.eval_episodes,
                "rollout/full_return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
                **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
