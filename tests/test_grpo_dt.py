@@ -116,7 +116,7 @@ def test_discounted_sum():
 def test_presets_match_the_papers_table():
     import csv
 
-    with open(os.path.join(ROOT, "..", "shared", "paper", "grpo_dt_hyperparameters.csv")) as f:
+    with open(os.path.join(ROOT, "tests", "data", "grpo_dt_hyperparameters.csv")) as f:
         rows = {r["dataset"]: r for r in csv.DictReader(f)}
     assert set(rows) == set(grpo_dt.PRESETS)
     names = {"n_batch": "n_batch", "c_offline": "c_offline", "c_online": "c_online", "g_online": "g_online",

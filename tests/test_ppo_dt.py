@@ -138,7 +138,7 @@ def test_explained_variance():
 
 
 def test_presets_match_the_papers_table():
-    with open(os.path.join(ROOT, "..", "shared", "paper", "ppo_dt_hyperparameters.csv")) as f:
+    with open(os.path.join(ROOT, "tests", "data", "ppo_dt_hyperparameters.csv")) as f:
         rows = {r["dataset"]: r for r in csv.DictReader(f)}
     assert set(rows) == set(ppo_dt.PRESETS)
     names = {"n_batch": "n_batch", "c_offline": "c_offline", "c_online": "c_online", "g_online": "g_online",

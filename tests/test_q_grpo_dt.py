@@ -226,3 +226,9 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
         assert a["eval/normalized_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-5)
         if "critic/q1_loss" in a:
             assert a["critic/q1_loss"] == pytest.approx(b["critic/q1_loss"], rel=1e-3)
+
+
+def test_the_copied_grpo_table_is_grpo_dts():
+    import grpo_dt
+
+    assert q_grpo_dt._TABLE == grpo_dt._TABLE  # the same paper table in both scripts (no drift)
