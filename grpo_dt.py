@@ -525,6 +525,8 @@ if __name__ == "__main__":
     ref_model = copy.deepcopy(model).requires_grad_(False)  # pi_ref, refreshed every ref_update_every updates
     target_entropy = -float(spec.act_dim)  # rho = -dim(A)
     print("resolved config:", json.dumps(asdict(args)))
+    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
+        json.dump(asdict(args), f, indent=1)
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
 
     replay: list[dict] = []  # FIFO of full trajectories

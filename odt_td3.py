@@ -549,6 +549,8 @@ if __name__ == "__main__":
                        max_ep_len=spec.max_episode_steps, init_temperature=args.init_temperature)  # fmt: skip
         model = DecisionTransformer(cfg).to(device)
     print("resolved config:", json.dumps(asdict(args)))
+    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
+        json.dump(asdict(args), f, indent=1)
     optimizer = torch_optimizer.Lamb(model.optim_groups(args.weight_decay), lr=args.learning_rate, eps=1e-8)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))
     temperature_optimizer = torch.optim.Adam([model.log_temperature], lr=args.temperature_lr)

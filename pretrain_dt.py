@@ -210,6 +210,8 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
     os.makedirs(args.run_dir, exist_ok=True)
+    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
+        json.dump(asdict(args), f, indent=1)
     ckpt_path = os.path.join(args.run_dir, "checkpoint.pt")
     metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
 

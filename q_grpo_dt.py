@@ -549,6 +549,8 @@ if __name__ == "__main__":
     critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=args.critic_weight_decay)
     target_entropy = -float(spec.act_dim)  # rho = -dim(A)
     print("resolved config:", json.dumps(asdict(args)))
+    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
+        json.dump(asdict(args), f, indent=1)
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
 
     replay: list[dict] = []  # FIFO of full trajectories

@@ -262,6 +262,9 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
     assert all(r["env_steps"] > 0 for r in full[1:]) and full[3]["env_steps"] > full[1]["env_steps"]
     assert "train/ratio_mean" in full[3] and math.isfinite(full[3]["train/kl"])
     assert "iter 3/3" in stdout
+    with open(tmp_path / "full" / "config.json") as f:  # the resolved configuration is logged
+        config = json.load(f)
+    assert config["l_traj"] == 3 and config["rtg_scale"] == 1e-3 and config["clip_eps"] == 0.2
     # interrupted after 2 iterations (checkpoint every iteration), then resumed to 3
     run_grpo(["--pretrained-path", tiny_checkpoint, "--iterations", "2", "--save-every", "1"], tmp_path / "part")
     resumed, _ = run_grpo(["--pretrained-path", tiny_checkpoint, "--iterations", "3", "--resume"], tmp_path / "part")
