@@ -18,6 +18,16 @@ TINY = ["--hidden-size", "16", "--n-layer", "1", "--n-head", "1", "--batch-size"
         "--warmup-steps", "5", "--no-cuda"]  # fmt: skip
 
 
+# Tiny settings for one iteration of each finetuning script that loads a pretrain_dt.py checkpoint
+FINETUNE = {
+    "grpo_dt.py": ["--n-traj-sample", "1", "--n-reset-points", "1", "--group-size", "2", "--l-eval", "5",
+                   "--n-batch", "2"],
+    "ppo_dt.py": ["--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2", "--value-hidden", "16"],
+    "q_grpo_dt.py": ["--n-traj-sample", "2", "--n-score-points", "2", "--group-size", "4", "--n-batch", "8",
+                     "--n-updates", "2", "--critic-steps", "5", "--critic-batch", "16", "--critic-hidden", "32"],
+}  # fmt: skip
+
+
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
     """Keep generated data and cached pretraining out of the user's cache."""
@@ -36,7 +46,7 @@ def rows(run_dir):
         return [json.loads(r) for r in f]
 
 
-def test_pretrain_checkpoint_holds_everything_and_loads_into_grpo_dt(tmp_path, cache):
+def test_pretrain_checkpoint_holds_everything_and_loads_into_every_finetuning_script(tmp_path, cache):
     run_dir = tmp_path / "pre"
     out = run("pretrain_dt.py", ["--env-id", "hopper-random-v2", "--num-updates", "20", "--run-dir", str(run_dir),
                                  *TINY], cache)  # fmt: skip
@@ -73,13 +83,17 @@ def test_pretrain_checkpoint_holds_everything_and_loads_into_grpo_dt(tmp_path, c
         first_obs, first_action = f["observations"][0], f["actions"][0]
     policy.reset()
     np.testing.assert_allclose(policy.act(first_obs, 0.0), first_action, rtol=1e-5, atol=1e-6)
-    # and it finetunes
-    grpo = run("grpo_dt.py", ["--env-id", "hopper-random-v2", "--pretrained-path", str(run_dir / "checkpoint.pt"),
-                              "--iterations", "1", "--n-traj-sample", "1", "--n-reset-points", "1", "--group-size",
-                              "2", "--l-eval", "5", "--n-batch", "2", "--eval-episodes", "1", "--run-dir",
-                              str(tmp_path / "grpo"), "--no-cuda"], cache)  # fmt: skip
-    assert grpo.returncode == 0, grpo.stderr[-3000:]
-    assert rows(tmp_path / "grpo")[-1]["iteration"] == 1
+    # and every finetuning script loads it and starts from its score
+    pretrained_score = r[-1]["eval/normalized_score"]
+    for script, flags in FINETUNE.items():
+        out = run(script, ["--env-id", "hopper-random-v2", "--pretrained-path", str(run_dir / "checkpoint.pt"),
+                           "--iterations", "1", "--eval-episodes", "2", "--run-dir", str(tmp_path / script),
+                           "--no-cuda", *flags], cache)  # fmt: skip
+        assert out.returncode == 0, (script, out.stderr[-3000:])
+        first, last = rows(tmp_path / script)[0], rows(tmp_path / script)[-1]
+        assert last["iteration"] == 1, script
+        # row 0: the loaded policy evaluated as pretraining evaluated it (same seeds, mean action, g_online)
+        assert first["eval/normalized_score"] == pytest.approx(pretrained_score, rel=1e-6), script
 
 
 def test_resume_continues_where_it_stopped(tmp_path, cache):
