@@ -285,3 +285,29 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
 def test_ablations_run(tiny_checkpoint, tmp_path, flags):
     rows, _ = run_grpo(["--pretrained-path", tiny_checkpoint, "--iterations", "1", *flags], tmp_path / "abl")
     assert rows[-1]["iteration"] == 1 and rows[-1]["sub/env_steps"] > 0
+
+
+def test_kl_term_is_zero_against_itself_and_grows_with_the_change():
+    """The KL(pi || pi_ref) term of the update, on stored sub-trajectories, as grpo_dt computes it."""
+    model = tiny_model(11, 3)
+    trajs, _, mean, std = collect(model)
+    args = grpo_dt.resolve(grpo_dt.Args(env_id="hopper-random-v2", group_size=2, l_traj=3, l_eval=0, c_online=1))
+    args.rtg_scale = 1e-3
+    envs = BatchEnv("hopper-random-v2", 2)
+    rec, _ = grpo_dt.generate_groups(model, envs, [(0, 0)], trajs, args, mean, std, "cpu")
+    envs.close()
+    batch = grpo_dt.records_to_entries(rec, "cpu")
+    m = batch["step_mask"].float()
+    ref = tiny_model(11, 3)  # same seed: the same weights
+    _, mu, log_std = grpo_dt.step_log_probs(model, batch)
+    _, mu_ref, log_std_ref = grpo_dt.step_log_probs(ref, batch)
+    kl = (grpo_dt.tanh_gaussian_kl(mu, log_std, mu_ref, log_std_ref) * m).sum() / m.sum()
+    assert kl.item() == pytest.approx(0.0, abs=1e-10)
+    small, large = [], []
+    for scale, out in ((0.01, small), (0.1, large)):
+        moved = tiny_model(11, 3)
+        with torch.no_grad():
+            moved.action_head.bias += scale
+        _, mu2, ls2 = grpo_dt.step_log_probs(moved, batch)
+        out.append(((grpo_dt.tanh_gaussian_kl(mu2, ls2, mu_ref, log_std_ref) * m).sum() / m.sum()).item())
+    assert 0 < small[0] < large[0]
