@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import grpo_dt
-from common.model import DecisionTransformer, DTConfig, save_checkpoint
+from common.model import DecisionTransformer, DTConfig
 from common.state import BatchEnv
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -230,17 +230,6 @@ def test_fifo_keeps_the_newest():
 
 
 # ---- end to end: runs, learns nothing silly, resumes with the same numbers ------------------------
-
-
-@pytest.fixture
-def tiny_checkpoint(tmp_path):
-    torch.manual_seed(0)
-    cfg = DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.1, max_length=5, init_temperature=0.1)
-    path = str(tmp_path / "pre.pt")
-    save_checkpoint(path, DecisionTransformer(cfg), state_mean=np.zeros(11, np.float32),
-                    state_std=np.ones(11, np.float32), rtg_scale=1e-3, eval_rtg=3600, eval_context=1,
-                    dataset="hopper-random-v2", dataset_source="test", finished=True)  # fmt: skip
-    return path
 
 
 SMALL = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4",

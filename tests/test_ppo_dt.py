@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import ppo_dt
-from common.model import DecisionTransformer, DTConfig, save_checkpoint
+from common.model import DecisionTransformer, DTConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 torch.set_num_threads(1)  # tiny models: on a shared 2-core CPU extra threads only contend
@@ -246,17 +246,6 @@ def test_gather_batch_pads_short_sub_trajectories():
 
 
 # ---- end to end: runs, resumes with the same numbers ---------------------------------------------------
-
-
-@pytest.fixture
-def tiny_checkpoint(tmp_path):
-    torch.manual_seed(0)
-    cfg = DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.1, max_length=5, init_temperature=0.1)
-    path = str(tmp_path / "pre.pt")
-    save_checkpoint(path, DecisionTransformer(cfg), state_mean=np.zeros(11, np.float32),
-                    state_std=np.ones(11, np.float32), rtg_scale=1e-3, eval_rtg=3600, eval_context=1,
-                    dataset="hopper-random-v2", dataset_source="test", finished=True)  # fmt: skip
-    return path
 
 
 SMALL = ["--env-id", "hopper-random-v2", "--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2",

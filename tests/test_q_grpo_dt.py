@@ -13,7 +13,7 @@ import torch.nn as nn
 
 import q_grpo_dt
 from common.envs import DATASETS
-from common.model import DecisionTransformer, DTConfig, save_checkpoint
+from common.model import DecisionTransformer, DTConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -176,17 +176,6 @@ def test_episodes_and_transitions_next_window_is_the_shifted_window():
 
 
 # ---- end to end: runs, only full trajectories touch the env, resumes with the same numbers -----------------
-
-
-@pytest.fixture
-def tiny_checkpoint(tmp_path):
-    torch.manual_seed(0)
-    cfg = DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.1, max_length=5, init_temperature=0.1)
-    path = str(tmp_path / "pre.pt")
-    save_checkpoint(path, DecisionTransformer(cfg), state_mean=np.zeros(11, np.float32),
-                    state_std=np.ones(11, np.float32), rtg_scale=1e-3, eval_rtg=3600, eval_context=1,
-                    dataset="hopper-random-v2", dataset_source="test", finished=True)  # fmt: skip
-    return path
 
 
 SMALL = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-score-points", "2", "--group-size", "4",
