@@ -447,16 +447,25 @@ def generate_groups(model, envs, points, replay, args, state_mean, state_std, de
     return rec, rec["env_steps"]
 
 
-def records_to_entries(rec, device) -> dict:
-    """Per-step rollout records -> one buffer entry per environment: windows [n, L, c, ...] etc."""
-    L = len(rec["windows"])
-    windows = {k: torch.as_tensor(np.stack([rec["windows"][t][k] for t in range(L)], axis=1), device=device)
-               for k in rec["windows"][0]}  # fmt: skip
+def records_to_entries(rec, device, length: Optional[int] = None) -> dict:
+    """Per-step rollout records -> one buffer entry per environment: windows [n, L, c, ...] etc.
+
+    With ``length``, entries are padded to L = length steps (zeros, step mask False): a rollout
+    stops early when every environment has finished, and buffer entries must share one length.
+    """
+
+    def stack(per_step: list) -> torch.Tensor:  # L arrays [n, ...] -> [n, length, ...]
+        x = np.stack(per_step, axis=1)
+        if length is not None and x.shape[1] < length:
+            x = np.concatenate([x, np.zeros((x.shape[0], length - x.shape[1], *x.shape[2:]), x.dtype)], axis=1)
+        return torch.as_tensor(x, device=device)
+
+    windows = {k: stack([w[k] for w in rec["windows"]]) for k in rec["windows"][0]}
     return {
         **{f"w_{k}": v for k, v in windows.items()},  # [n, L, c, ...] the context at each step
-        "actions": torch.as_tensor(np.stack(rec["actions"], axis=1), device=device),  # [n, L, act_dim]
-        "old_logp": torch.as_tensor(np.stack(rec["logp"], axis=1), device=device),  # [n, L]
-        "step_mask": torch.as_tensor(np.stack(rec["step_mask"], axis=1), device=device),  # [n, L]
+        "actions": stack(rec["actions"]),  # [n, L, act_dim]
+        "old_logp": stack(rec["logp"]),  # [n, L]
+        "step_mask": stack(rec["step_mask"]),  # [n, L]
     }
 
 
@@ -635,7 +644,7 @@ if __name__ == "__main__":
                 rng.shuffle(points)  # groups of G members from different reset points
             rec, rec_steps = generate_groups(model, sub_envs, points, replay, args, state_mean, state_std, device)
             group_rewards = rec["discounted"].reshape(-1, args.group_size)
-            chunks = records_to_entries(rec, device)
+            chunks = records_to_entries(rec, device, length=args.l_traj)
             rows_per_member = 1
             if args.hindsight_relabel:
                 # Ablation (Fig. hindsight-relabel): RTG tokens become the achieved return-to-go.

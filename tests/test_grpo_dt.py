@@ -223,6 +223,24 @@ def test_old_log_prob_is_what_the_current_policy_gives_on_the_stored_context():
     envs.close()
 
 
+def test_groups_that_all_finish_early_are_padded_to_l_traj():
+    """Every member can fall before L_traj steps; the entries still share the buffer's length."""
+    model = tiny_model(11, 3)
+    trajs, _, mean, std = collect(model)
+    args = grpo_dt.resolve(grpo_dt.Args(env_id="hopper-random-v2", group_size=2, l_traj=400, l_eval=0, c_online=1))
+    args.rtg_scale = 1e-3
+    envs = BatchEnv("hopper-random-v2", 2)
+    rec, _ = grpo_dt.generate_groups(model, envs, [(0, 0)], trajs, args, mean, std, "cpu")
+    envs.close()
+    assert len(rec["windows"]) < 400  # a random policy falls long before 400 steps
+    entries = grpo_dt.records_to_entries(rec, "cpu", length=400)
+    assert entries["w_states"].shape[:3] == (2, 400, 1) and entries["old_logp"].shape == (2, 400)
+    assert not entries["step_mask"][:, len(rec["windows"]) :].any()
+    buf = grpo_dt.append_fifo(None, entries, 8)
+    buf = grpo_dt.append_fifo(buf, entries, 8)  # entries of another length would fail here
+    assert buf["step_mask"].shape == (4, 400)
+
+
 def test_fifo_keeps_the_newest():
     buf = grpo_dt.append_fifo(None, {"a": torch.arange(3)}, 4)
     buf = grpo_dt.append_fifo(buf, {"a": torch.arange(3, 6)}, 4)
