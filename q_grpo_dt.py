@@ -131,7 +131,7 @@ class Args:
     pretrained_path: Optional[str] = None
     """checkpoint of pretrain_dt.py; without one, pretrain_dt.py runs first and its result is cached"""
     pretrain_flags: str = ""
-    """extra flags for pretrain_dt.py when it runs here, e.g. '--num-updates 300 --hidden-size 128'"""
+    """extra flags for pretrain_dt.py when it runs here, written with '=': --pretrain-flags='--num-updates 300'"""
     iterations: int = 200
     """outer iterations T (paper: unspecified; an argument)"""
     n_full: Optional[int] = None
