@@ -627,14 +627,10 @@ if __name__ == "__main__":
                           args.bf16, until_done=True)  # fmt: skip
             envs.close()
             group_rewards = rec["return"].reshape(-1, args.group_size)
-            whole = records_to_entries(rec, device)
-            T = whole["step_mask"].shape[1]
-            n_chunks = -(-T // args.l_traj)
-            pad = n_chunks * args.l_traj - T
-            chunks = {}
-            for k, v in whole.items():  # [n, T, ...] -> [n * n_chunks, L_traj, ...]
-                v = torch.cat([v, torch.zeros((v.shape[0], pad, *v.shape[2:]), dtype=v.dtype, device=device)], 1)
-                chunks[k] = v.view(v.shape[0] * n_chunks, args.l_traj, *v.shape[2:])
+            n_chunks = -(-len(rec["windows"]) // args.l_traj)  # ceil(T / L_traj)
+            whole = records_to_entries(rec, device, length=n_chunks * args.l_traj)  # padded to whole chunks
+            # [n, n_chunks * L_traj, ...] -> [n * n_chunks, L_traj, ...]
+            chunks = {k: v.view(v.shape[0] * n_chunks, args.l_traj, *v.shape[2:]) for k, v in whole.items()}
             rec_steps = rec["env_steps"]
             rows_per_member = n_chunks  # env i owns rows i * n_chunks ... (i + 1) * n_chunks - 1
         else:
