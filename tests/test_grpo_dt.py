@@ -318,3 +318,14 @@ def test_kl_term_is_zero_against_itself_and_grows_with_the_change():
         _, mu2, ls2 = grpo_dt.step_log_probs(moved, batch)
         out.append(((grpo_dt.tanh_gaussian_kl(mu2, ls2, mu_ref, log_std_ref) * m).sum() / m.sum()).item())
     assert 0 < small[0] < large[0]
+
+
+def test_hindsight_ablation_rolls_each_sub_trajectory_to_the_episode_end(tiny_checkpoint, tmp_path):
+    """With relabeling, the achieved return-to-go needs the rest of the episode: more env steps, same start."""
+    base, _ = run_grpo(["--pretrained-path", tiny_checkpoint, "--iterations", "1"], tmp_path / "base")
+    relabel, _ = run_grpo(["--pretrained-path", tiny_checkpoint, "--iterations", "1", "--hindsight-relabel"],
+                          tmp_path / "relabel")  # fmt: skip
+    assert relabel[1]["rollout/full_return"] == base[1]["rollout/full_return"]  # the same full rollout
+    assert relabel[1]["sub/env_steps"] > base[1]["sub/env_steps"]
+    # the scored reward still covers only L_traj + L_eval steps
+    assert relabel[1]["sub/reward_mean"] == pytest.approx(base[1]["sub/reward_mean"])
