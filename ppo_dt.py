@@ -24,11 +24,9 @@ Implementation details with where each comes from: docs/ppo_dt.md.
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import os
 import random
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -40,12 +38,12 @@ import torch.nn as nn
 import torch_optimizer
 import tyro
 
-from common.datasets import puredt_cache_root
 from common.envs import DatasetError, get_spec
 from common.model import (
     ContextWindow,
     DecisionTransformer,
     load_checkpoint,
+    pretrained_checkpoint,
     save_checkpoint,
     tanh_gaussian_entropy,
     tanh_gaussian_kl,
@@ -192,27 +190,6 @@ def resolve(args: Args) -> Args:
     if args.run_dir is None:
         args.run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}")
     return args
-
-
-def pretrained_checkpoint(args: Args) -> str:
-    """The checkpoint to finetune: --pretrained-path, or pretrain_dt.py's output, run and cached here."""
-    if args.pretrained_path is not None:
-        if not os.path.exists(args.pretrained_path):
-            raise DatasetError(f"--pretrained-path {args.pretrained_path} does not exist")
-        return args.pretrained_path
-    key = hashlib.sha1(f"{args.env_id} {args.seed} {args.pretrain_flags}".encode()).hexdigest()[:10]
-    run_dir = os.path.join(puredt_cache_root(), "pretrained", f"{args.env_id}__seed{args.seed}__{key}")
-    path = os.path.join(run_dir, "checkpoint.pt")
-    if os.path.exists(path) and torch.load(path, map_location="cpu", weights_only=False).get("finished"):
-        print(f"using cached pretrained checkpoint {path}")
-        return path
-    print(f"no --pretrained-path: pretraining first with pretrain_dt.py (cached in {run_dir})")
-    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pretrain_dt.py")
-    cmd = [sys.executable, script, "--env-id", args.env_id, "--seed", str(args.seed), "--run-dir", run_dir, "--resume"]
-    cmd += args.pretrain_flags.split() + ([] if args.cuda else ["--no-cuda"])
-    if subprocess.run(cmd).returncode != 0:
-        sys.exit("error: pretraining failed (see its output above)")
-    return path
 
 
 # ALGO LOGIC: the pieces of Algorithm 2, as plain functions
@@ -453,7 +430,7 @@ if __name__ == "__main__":
     try:
         args = resolve(args)
         spec = get_spec(args.env_id)
-        ckpt_file = pretrained_checkpoint(args)
+        ckpt_file = pretrained_checkpoint(args.env_id, args.seed, args.pretrain_flags, args.pretrained_path, args.cuda)
     except DatasetError as e:
         sys.exit(f"error: {e}")
 

@@ -26,8 +26,11 @@ is *not* among ``optim_groups`` (it has its own optimizer in every script).
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
+import subprocess
+import sys
 from dataclasses import asdict, dataclass
 from typing import Optional
 
@@ -445,3 +448,34 @@ class CheckpointPolicy:
 def load_policy(checkpoint_path: str, device="cpu") -> CheckpointPolicy:
     """A checkpoint as a policy object with ``reset()`` and ``act(obs, reward)`` (dataset generation)."""
     return CheckpointPolicy(checkpoint_path, device)
+
+
+def pretrained_checkpoint(env_id: str, seed: int, pretrain_flags: str = "", pretrained_path: Optional[str] = None,
+                          cuda: bool = True) -> str:  # fmt: skip
+    """The checkpoint a finetuning script starts from: ``pretrained_path``, or pretrain_dt.py's result.
+
+    Without a path, ``pretrain_dt.py`` runs (as a subprocess, with ``pretrain_flags``) and its
+    checkpoint is cached under ``<PureDT cache>/pretrained/`` keyed by (dataset, seed, flags). The
+    key is shared by every finetuning script, so they reuse each other's pretraining; an
+    interrupted pretraining resumes. A missing path raises DatasetError (a one-line user error).
+    """
+    from common.datasets import puredt_cache_root  # here, to keep the model importable on its own
+    from common.envs import DatasetError
+
+    if pretrained_path is not None:
+        if not os.path.exists(pretrained_path):
+            raise DatasetError(f"--pretrained-path {pretrained_path} does not exist")
+        return pretrained_path
+    key = hashlib.sha1(f"{env_id} {seed} {pretrain_flags}".encode()).hexdigest()[:10]
+    run_dir = os.path.join(puredt_cache_root(), "pretrained", f"{env_id}__seed{seed}__{key}")
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if os.path.exists(path) and torch.load(path, map_location="cpu", weights_only=False).get("finished"):
+        print(f"using cached pretrained checkpoint {path}")
+        return path
+    print(f"no --pretrained-path: pretraining first with pretrain_dt.py (cached in {run_dir})")
+    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrain_dt.py")
+    cmd = [sys.executable, script, "--env-id", env_id, "--seed", str(seed), "--run-dir", run_dir, "--resume"]
+    cmd += pretrain_flags.split() + ([] if cuda else ["--no-cuda"])
+    if subprocess.run(cmd).returncode != 0:
+        sys.exit("error: pretraining failed (see its output above)")
+    return path

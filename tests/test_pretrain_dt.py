@@ -143,3 +143,16 @@ def test_malformed_and_mismatched_files(tmp_path, cache):
             f[key] = np.zeros(shape)
     out = run("pretrain_dt.py", ["--env-id", "hopper-medium-v2", "--dataset-path", str(wrong)], cache)
     assert out.returncode != 0 and "expected [N, 11]" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_finetuning_without_a_checkpoint_pretrains_once_and_every_script_reuses_it(tmp_path, cache):
+    flags = "--pretrain-flags=" + " ".join(TINY[:-1]) + " --num-updates 4"  # TINY ends with --no-cuda
+    base = ["--env-id", "hopper-random-v2", "--iterations", "1", "--eval-episodes", "1", "--no-cuda"]
+    first = run("grpo_dt.py", [*base, flags, *FINETUNE["grpo_dt.py"], "--run-dir", str(tmp_path / "g")], cache)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "pretraining first with pretrain_dt.py" in first.stdout
+    second = run("ppo_dt.py", [*base, flags, *FINETUNE["ppo_dt.py"], "--run-dir", str(tmp_path / "p")], cache)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "using cached pretrained checkpoint" in second.stdout and "pretraining first" not in second.stdout
+    missing = run("q_grpo_dt.py", [*base, "--pretrained-path", str(tmp_path / "nope.pt")], cache)
+    assert missing.returncode != 0 and "does not exist" in missing.stderr and "Traceback" not in missing.stderr
