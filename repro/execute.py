@@ -114,13 +114,17 @@ def execute_run(run) -> Result:
             finish_marker(run)
             return Result(run.key, "skipped", log)
         os.makedirs(run.run_dir, exist_ok=True)
-        write_marker(run.run_dir, {"identity": run.identity, "command": run.display(), "finished": False})
+        previous = read_marker(run.run_dir) or {}
+        write_marker(run.run_dir, {"identity": run.identity, "command": run.display(), "finished": False,
+                                   "wall_s": float(previous.get("wall_s", 0.0))})  # fmt: skip
         env = {**os.environ, **run.env}
         with open(log, "a") as f:
             f.write(f"\n# repro {time.strftime('%Y-%m-%d %H:%M:%S')} ({f'{state} {why}'.strip()}): {run.display()}\n")
             f.flush()
             rc = subprocess.run(run.command(), cwd=run.repo, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
         seconds = time.time() - t0
+        marker = read_marker(run.run_dir) or {}
+        write_marker(run.run_dir, {**marker, "wall_s": float(marker.get("wall_s", 0.0)) + seconds})  # over attempts
         if rc != 0:
             return Result(run.key, "failed", log, seconds, f"exit status {rc}", state == "partial")
         progress = checkpoint_progress(run.run_dir)

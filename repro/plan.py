@@ -166,7 +166,7 @@ def build_plan(
     if scale not in SCALES:
         raise PlanError(f"unknown scale '{scale}'; known: {', '.join(SCALES)}")
     art, sc = ARTEFACTS[artefact], SCALES[scale]
-    n_seeds = sc.seeds if seeds is None else seeds
+    n_seeds = seeds if seeds is not None else (art.seeds or sc.seeds)
     if n_seeds < 1:
         raise PlanError(f"--seeds must be at least 1, got {n_seeds}")
     runs_root = os.path.abspath(os.path.join(runs_dir, scale))

@@ -76,6 +76,10 @@ METHODS: dict[str, Method] = {
     "grpo_dt_gm": Method("grpo_dt.py", ("--ratio", "geometric"), "with geometric mean", "dt"),
     **{f"grpo_dt_ltraj{v}": Method("grpo_dt.py", ("--l-traj", str(v)), f"L_traj = {v}", "dt") for v in L_TRAJ_SWEEP},
     **{f"grpo_dt_leval{v}": Method("grpo_dt.py", ("--l-eval", str(v)), f"L_eval = {v}", "dt") for v in L_EVAL_SWEEP},
+    # The CPU study's sweeps (issue 13): L_traj in {3, 15, 50} and L_eval in {10, 100, 400}; the middle
+    # values are the cpu scale's GRPO-DT run itself (preset L_traj 15, --l-eval 100), so only the ends are new
+    **{f"grpo_dt_ltraj{v}": Method("grpo_dt.py", ("--l-traj", str(v)), f"L_traj = {v}", "dt") for v in (3, 50)},
+    "grpo_dt_leval10": Method("grpo_dt.py", ("--l-eval", "10"), "L_eval = 10", "dt"),
 }
 
 # Scripts and flags that other helpers are adding now: a registered command that needs one of
@@ -112,6 +116,10 @@ class Artefact:
     panels: tuple[Panel, ...] = field(default_factory=tuple)
     why: str = ""
     """where the paper does not name the environments: what we chose, and why"""
+    seeds: Optional[int] = None
+    """seeds 1..seeds for this artefact (default: the scale's); --seeds still wins"""
+    directions: tuple[str, ...] = ()
+    """the paper's claims this artefact checks (who wins, which ablation hurts), printed under its table"""
 
 
 TABLE1_METHODS = ("dt", "iql", "odt", "odt_td3", "ppo_dt", "grpo_dt")
@@ -183,6 +191,51 @@ ARTEFACTS: dict[str, Artefact] = {
 }
 
 
+# The CPU-scale study (issue 13): the paper's comparisons on the two Hopper datasets that exist offline,
+# the generated random stand-in and the SAC-collected data as hopper-medium (scale "cpu" maps them).
+STUDY_DATASETS = ("hopper-random-v2", "hopper-medium-v2")
+STUDY_METHODS = ("dt", "iql", "odt", "odt_td3", "ppo_dt", "grpo_dt", "q_grpo_dt")
+ARTEFACTS["study"] = Artefact(
+    "issue 13: Table 1 and Fig. exp_main at CPU scale",
+    "curves",
+    "Every method on the offline Hopper datasets (CPU scale)",
+    (Panel("main", "all methods", STUDY_DATASETS, STUDY_METHODS),),
+    why="The two Hopper datasets the machine has offline: generated hopper-random and the SAC data (hopper-medium).",
+    seeds=3,
+    directions=(
+        "hopper-random (Table 1): PPO-DT 106.97 > GRPO-DT 99.20 > ODT+TD3 83.32 > IQL 41.02 > ODT 30.43 > DT 2.13",
+        "hopper-medium (Table 1): GRPO-DT 108.81 > PPO-DT 105.65 > ODT+TD3 101.47 > ODT 98.02 > IQL 74.19 > DT 46.46",
+        "Q-guided GRPO-DT (Fig. additional (b)): close to reset-based GRPO-DT (\"maintains strong performance\")",
+    ),
+)
+ARTEFACTS["study-ablation"] = Artefact(
+    "issue 13: Figs. hindsightrelabel, ablation and additional (c), (d) at CPU scale",
+    "curves",
+    "GRPO-DT's design choices on the SAC Hopper data (CPU scale)",
+    (
+        Panel("relabel", "with vs without hindsight relabeling", ("hopper-medium-v2",), ("grpo_dt", "grpo_dt_relabel")),
+        Panel("full", "sub-trajectory vs full trajectory", ("hopper-medium-v2",), ("grpo_dt", "grpo_dt_full")),
+        Panel("states", "consistent vs inconsistent states", ("hopper-medium-v2",), ("grpo_dt", "grpo_dt_inconsistent")),
+        Panel("ratio", "sequence vs token vs geometric mean", ("hopper-medium-v2",),
+              ("grpo_dt", "grpo_dt_token", "grpo_dt_gm")),
+        Panel("reset", "active vs uniform reset points", ("hopper-medium-v2",), ("grpo_dt", "grpo_dt_uniform")),
+        Panel("ltraj", "L_traj in {3, 15, 50}", ("hopper-medium-v2",), ("grpo_dt_ltraj3", "grpo_dt", "grpo_dt_ltraj50")),
+        Panel("leval", "L_eval in {10, 100, 400}", ("hopper-medium-v2",), ("grpo_dt_leval10", "grpo_dt", "grpo_dt_leval400")),
+    ),  # fmt: skip
+    why="The SAC-collected Hopper data (hopper-medium at the cpu scale); GRPO-DT is L_traj 15, L_eval 100 there.",
+    seeds=2,
+    directions=(
+        "hindsight relabeling hurts (Fig. hindsightrelabel: unstable, lower)",
+        "full trajectories hurt (Fig. ablation (a): slower, lower)",
+        "inconsistent states hurt (Fig. ablation (b): less stable)",
+        "token-level ratio hurts (Fig. ablation (c)); the geometric mean hurts (Fig. ablation (e))",
+        "uniform reset points learn slower than active ones (Fig. ablation (d))",
+        "L_traj: both 3 and 50 worse than the middle (Fig. additional (c))",
+        "L_eval: 10 unstable or collapses, larger is better (Fig. additional (d))",
+    ),
+)
+
+
 # ---------------------------------------------------------------------------------------------
 # Scales: named sets of flag overrides applied to every run of an artefact
 @dataclass(frozen=True)
@@ -248,7 +301,11 @@ SCALES: dict[str, Scale] = {
                 "--pretrain-updates",
                 "300",
                 "--warmup-steps",
-                "300",
+                "30",
+                # the cpu pretraining's lr (pretrain_dt.py above), so ODT's own 300-update pretraining matches
+                # the DT the other methods start from; their code has one optimiser, so it stays 1e-3 online
+                "--learning-rate",
+                "1e-3",
                 "--actor-steps",
                 "30",
                 "--no-cuda",

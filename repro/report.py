@@ -5,9 +5,13 @@ update for pretrain_dt.py), ``config.json``, and the counters of the last checkp
 runner's ``repro.json`` when it holds them). Over seeds, every number is the mean and the standard
 deviation (numpy's, ddof=0) of the per-seed values.
 
-- final score: the last evaluation of a finished run (``eval/normalized_score``, the D4RL score x100);
+- final score: the mean of the last ``FINAL_EVALS`` evaluations of a finished run after iteration 0
+  (``eval/normalized_score``, the D4RL score x100; one fixed-seed evaluation swings by several points
+  from one iteration to the next); for pretrain_dt.py the last evaluation, the score of the checkpoint
+  the finetuning methods start from;
 - best score: the highest evaluation after iteration 0 (iteration 0 is the pretrained policy's);
-- env steps and gradient updates: what the run used online (pretrain_dt.py: its offline updates).
+- env steps and gradient updates: what the run used online (pretrain_dt.py: its offline updates);
+- wall time: the seconds the runner measured around the script, summed over its attempts (``repro.json``).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from repro.registry import ADROIT, ANTMAZE, METHODS, MUJOCO, SCALES
 METRIC = "eval/normalized_score"
 DATA_SEED = 1  # a generated stand-in depends on the seed; the table shows seed 1's, the DT seed-1 run's data
 GENERATED_STEPS = "1000000"  # the scripts' default --generated-steps
+FINAL_EVALS = 3  # issue 13: "final = mean of the last 3 evaluations"
 
 
 def read_rows(run_dir: str) -> list[dict]:
@@ -40,13 +45,14 @@ def read_rows(run_dir: str) -> list[dict]:
 
 def read_curve(run_dir: str, metric: str = METRIC) -> dict[str, list[float]]:
     """{'iteration': [...], 'env_steps': [...], 'y': [...]} over the rows of metrics.jsonl that carry ``metric``."""
-    xs, steps, ys = [], [], []
+    xs, steps, ys, pretraining = [], [], [], False
     for row in read_rows(run_dir):
         if metric in row:
+            pretraining = "iteration" not in row  # pretrain_dt.py logs per update
             xs.append(row.get("iteration", row.get("update")))
             steps.append(row.get("env_steps", 0))
             ys.append(float(row[metric]))
-    return {"iteration": xs, "env_steps": steps, "y": ys}
+    return {"iteration": xs, "env_steps": steps, "y": ys, "pretraining": pretraining}
 
 
 def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
@@ -62,11 +68,13 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
     bad = [x for x, y in zip(curve["iteration"], curve["y"]) if not math.isfinite(y)]
     config_path = os.path.join(run_dir, "config.json")
     config = json.load(open(config_path)) if os.path.exists(config_path) else {}
+    final = curve["y"][-1] if curve["pretraining"] else float(np.mean(online[-FINAL_EVALS:]))
     return {
         "run_dir": run_dir,
         "finished": bool(progress.get("finished")),
         "iteration": progress.get("iteration", curve["iteration"][-1]),
-        "final": curve["y"][-1],
+        "final": final,
+        "wall_s": marker.get("wall_s"),
         "best": max(online) if not bad else float("nan"),
         "env_steps": float(curve["env_steps"][-1]),
         "updates": progress.get("updates"),
@@ -111,8 +119,9 @@ def collect(plan: Plan) -> tuple[dict, list[str]]:
 def table_markdown(plan: Plan, cells: dict) -> str:
     """One row per (dataset, method): our mean ± std over finished seeds, the paper's Table 1 beside."""
     lines = [
-        "| dataset | method | final score | best score | env steps | gradient updates | seeds | paper (Table 1) |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| dataset | method | final score (mean of last {FINAL_EVALS}) | best score | env steps | gradient updates | "
+        "wall time (min) | seeds | paper (Table 1) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     shown = set()  # a (dataset, method) that several panels share (the GRPO-DT baseline) is one row
     for _, datasets, methods in plan.panels:
@@ -129,6 +138,7 @@ def table_markdown(plan: Plan, cells: dict) -> str:
                     best = fmt(*mean_std(s["best"] for s in done))
                 steps = fmt(*mean_std(s["env_steps"] for s in done), digits=0)
                 updates = fmt(*mean_std(s["updates"] for s in done), digits=0)
+                wall = fmt(*mean_std(s["wall_s"] / 60 if s["wall_s"] is not None else None for s in done), digits=1)
                 paper = TABLE1.get(dataset, {}).get(method)
                 paper_s = (
                     "-"
@@ -137,7 +147,7 @@ def table_markdown(plan: Plan, cells: dict) -> str:
                 )
                 label = METHODS[method].label or method
                 lines.append(
-                    f"| {dataset} | {label} | {final} | {best} | {steps} | {updates} | {len(done)} | {paper_s} |"
+                    f"| {dataset} | {label} | {final} | {best} | {steps} | {updates} | {wall} | {len(done)} | {paper_s} |"
                 )
     return "\n".join(lines)
 
@@ -254,6 +264,8 @@ def write_report(plan: Plan, out_dir: str) -> list[str]:
     else:
         cells, notes = collect(plan)
         md += [table_markdown(plan, cells), ""]
+        if art.directions:
+            md += ["The paper's direction, for each comparison above:", *[f"- {d}" for d in art.directions], ""]
         if art.kind == "curves":
             for panel, datasets, methods in plan.panels:
                 if not datasets or not methods:

@@ -338,7 +338,7 @@ def test_a_run_dir_of_another_command_is_not_touched(tiny):
 
 # ---------------------------------------------------------------------------------------------
 # Report
-def fake_run(run, finals, env_step=100, updates=8, finished=True):
+def fake_run(run, finals, env_step=100, updates=8, finished=True, wall_s=None):
     """A run directory as a finetuning script leaves it: iteration 0 (pretrained) then one row per iteration."""
     os.makedirs(run.run_dir, exist_ok=True)
     with open(os.path.join(run.run_dir, "metrics.jsonl"), "w") as f:
@@ -348,23 +348,24 @@ def fake_run(run, finals, env_step=100, updates=8, finished=True):
         json.dump({"dataset_source": "generated:test"}, f)
     with open(os.path.join(run.run_dir, "repro.json"), "w") as f:
         json.dump({"identity": run.identity, "finished": finished, "iteration": len(finals) - 1,
-                   "updates": updates}, f)  # fmt: skip
+                   "updates": updates, **({"wall_s": wall_s} if wall_s is not None else {})}, f)  # fmt: skip
 
 
 def test_report_builds_the_table_and_figures_from_run_dirs(tmp_path):
     runs_dir = str(tmp_path / "runs")
     plan = build_plan("results", "paper", ["hopper-random-v2"], ["grpo_dt", "ppo_dt"], 2, runs_dir, check_tree=False)
     runs = {(r.method, r.seed): r for r in plan.runs}
-    fake_run(runs[("grpo_dt", 1)], [2.0, 50.0, 10.0], env_step=100, updates=8)
-    fake_run(runs[("grpo_dt", 2)], [2.0, 30.0, 20.0], env_step=300, updates=16)
+    fake_run(runs[("grpo_dt", 1)], [2.0, 50.0, 10.0, 20.0, 30.0], env_step=100, updates=8, wall_s=120.0)
+    fake_run(runs[("grpo_dt", 2)], [2.0, 30.0, 20.0, 40.0, 60.0], env_step=300, updates=16, wall_s=240.0)
     fake_run(runs[("ppo_dt", 1)], [2.0, 5.0, float("nan")])
     fake_run(runs[("ppo_dt", 2)], [2.0, 5.0], finished=False)
     (md_path,) = write_report(plan, str(tmp_path / "out"))
     md = open(md_path).read()
     row = next(line for line in md.splitlines() if "| GRPO-DT |" in line)
     cells = [c.strip() for c in row.strip("|").split("|")]
-    # final 10 and 20; best 50 and 30; env steps 200 and 600; updates 8 and 16; the paper's 99.20 +- 3.80
-    assert cells[2:] == ["15.00 ± 5.00", "40.00 ± 10.00", "400 ± 200", "12 ± 4", "2", "99.20 ± 3.80"]
+    # final = mean of the last 3 evaluations: 20 and 40; best 50 and 60; env steps 400 and 1200; updates 8 and
+    # 16; wall time 2 and 4 min; the paper's 99.20 +- 3.80
+    assert cells[2:] == ["30.00 ± 10.00", "55.00 ± 5.00", "800 ± 400", "12 ± 4", "3.0 ± 1.0", "2", "99.20 ± 3.80"]
     ppo = next(line for line in md.splitlines() if "| PPO-DT |" in line)
     assert "non-finite" in ppo and "| 1 |" in ppo  # the unfinished seed is left out, the NaN is not hidden
     assert "NON-FINITE" in md and "not finished" in md
