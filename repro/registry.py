@@ -194,6 +194,7 @@ ARTEFACTS: dict[str, Artefact] = {
 # The CPU-scale study (issue 13): the paper's comparisons on the two Hopper datasets that exist offline,
 # the generated random stand-in and the SAC-collected data as hopper-medium (scale "cpu" maps them).
 STUDY_DATASETS = ("hopper-random-v2", "hopper-medium-v2")
+SAC = ("hopper-medium-v2",)  # the SAC data stands in for hopper-medium at the cpu scale
 STUDY_METHODS = ("dt", "iql", "odt", "odt_td3", "ppo_dt", "grpo_dt", "q_grpo_dt")
 ARTEFACTS["study"] = Artefact(
     "issue 13: Table 1 and Fig. exp_main at CPU scale",
@@ -205,7 +206,7 @@ ARTEFACTS["study"] = Artefact(
     directions=(
         "hopper-random (Table 1): PPO-DT 106.97 > GRPO-DT 99.20 > ODT+TD3 83.32 > IQL 41.02 > ODT 30.43 > DT 2.13",
         "hopper-medium (Table 1): GRPO-DT 108.81 > PPO-DT 105.65 > ODT+TD3 101.47 > ODT 98.02 > IQL 74.19 > DT 46.46",
-        "Q-guided GRPO-DT (Fig. additional (b)): close to reset-based GRPO-DT (\"maintains strong performance\")",
+        'Q-guided GRPO-DT (Fig. additional (b)): close to reset-based GRPO-DT ("maintains strong performance")',
     ),
 )
 ARTEFACTS["study-ablation"] = Artefact(
@@ -213,14 +214,13 @@ ARTEFACTS["study-ablation"] = Artefact(
     "curves",
     "GRPO-DT's design choices on the SAC Hopper data (CPU scale)",
     (
-        Panel("relabel", "with vs without hindsight relabeling", ("hopper-medium-v2",), ("grpo_dt", "grpo_dt_relabel")),
-        Panel("full", "sub-trajectory vs full trajectory", ("hopper-medium-v2",), ("grpo_dt", "grpo_dt_full")),
-        Panel("states", "consistent vs inconsistent states", ("hopper-medium-v2",), ("grpo_dt", "grpo_dt_inconsistent")),
-        Panel("ratio", "sequence vs token vs geometric mean", ("hopper-medium-v2",),
-              ("grpo_dt", "grpo_dt_token", "grpo_dt_gm")),
-        Panel("reset", "active vs uniform reset points", ("hopper-medium-v2",), ("grpo_dt", "grpo_dt_uniform")),
-        Panel("ltraj", "L_traj in {3, 15, 50}", ("hopper-medium-v2",), ("grpo_dt_ltraj3", "grpo_dt", "grpo_dt_ltraj50")),
-        Panel("leval", "L_eval in {10, 100, 400}", ("hopper-medium-v2",), ("grpo_dt_leval10", "grpo_dt", "grpo_dt_leval400")),
+        Panel("relabel", "with vs without hindsight relabeling", SAC, ("grpo_dt", "grpo_dt_relabel")),
+        Panel("full", "sub-trajectory vs full trajectory", SAC, ("grpo_dt", "grpo_dt_full")),
+        Panel("states", "consistent vs inconsistent states", SAC, ("grpo_dt", "grpo_dt_inconsistent")),
+        Panel("ratio", "sequence vs token vs geometric mean", SAC, ("grpo_dt", "grpo_dt_token", "grpo_dt_gm")),
+        Panel("reset", "active vs uniform reset points", SAC, ("grpo_dt", "grpo_dt_uniform")),
+        Panel("ltraj", "L_traj in {3, 15, 50}", SAC, ("grpo_dt_ltraj3", "grpo_dt", "grpo_dt_ltraj50")),
+        Panel("leval", "L_eval in {10, 100, 400}", SAC, ("grpo_dt_leval10", "grpo_dt", "grpo_dt_leval400")),
     ),  # fmt: skip
     why="The SAC-collected Hopper data (hopper-medium at the cpu scale); GRPO-DT is L_traj 15, L_eval 100 there.",
     seeds=2,

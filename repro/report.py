@@ -146,9 +146,8 @@ def table_markdown(plan: Plan, cells: dict) -> str:
                     else (f"{paper[0]:.2f}" + (f" ± {paper[1]:.2f}" if paper[1] is not None else ""))
                 )
                 label = METHODS[method].label or method
-                lines.append(
-                    f"| {dataset} | {label} | {final} | {best} | {steps} | {updates} | {wall} | {len(done)} | {paper_s} |"
-                )
+                cols = (dataset, label, final, best, steps, updates, wall, len(done), paper_s)
+                lines.append("| " + " | ".join(str(c) for c in cols) + " |")
     return "\n".join(lines)
 
 
