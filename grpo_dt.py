@@ -56,6 +56,7 @@ from common.model import (
 )
 from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
 from common.state import BatchEnv
+from common.video import record_episode
 
 # The paper's GRPO-DT table (appendix, Table "domain-specific"), one row per dataset name.
 # Columns: n_batch, c_offline, c_online, g_online, L_traj, L_eval, gamma, epsilon, Delta_r, lr, kappa_init.
@@ -180,6 +181,9 @@ class Args:
     """worker processes for the sub-trajectory environments (0: all in this process)"""
     bf16: bool = False
     """bf16 autocast for rollout forwards (the stored old log-probs always come from the update's fp32 forward)"""
+    capture_video: bool = False
+    """if toggled, writes one evaluation episode as a GIF to run_dir/videos: pretrained.gif, best.gif (at each new
+    best score) and final.gif"""
 
     # Ablations (paper Figs. hindsight-relabel and ablation); defaults are the paper's choices
     hindsight_relabel: bool = False
@@ -730,12 +734,25 @@ if __name__ == "__main__":
             numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
         )  # fmt: skip
 
+    def capture(name: str) -> None:  # --capture-video: the first evaluation episode, rendered offscreen
+        video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", f"{name}.gif"), args.g_online,
+                               args.c_online, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
+                               device)  # fmt: skip
+        print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
+
+    best_score = -float("inf")  # of the finetuned policy (iteration >= 1), for videos/best.gif
     if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
         returns, _ = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
                               state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
         score = float(spec.normalized_score(returns).mean())
         print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
         log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
+        if args.capture_video:
+            capture("pretrained")
+    elif os.path.exists(metrics_path):  # a resumed run keeps its best so far
+        with open(metrics_path) as f:
+            scores = [r["eval/normalized_score"] for r in map(json.loads, f) if r["iteration"] > 0]
+        best_score = max(scores, default=best_score)
 
     n_sub = args.n_traj_sample * args.n_reset_points * args.group_size
     sub_envs = BatchEnv(args.env_id, n_sub, num_workers=args.num_workers)
@@ -862,6 +879,11 @@ if __name__ == "__main__":
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
             save(iteration)
+        if args.capture_video and score.mean() > best_score:
+            capture("best")
+        best_score = max(best_score, float(score.mean()))
+    if args.capture_video:
+        capture("final")
     sub_envs.close()
     print(f"checkpoint: {run_ckpt}")
     if args.track:

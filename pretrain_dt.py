@@ -50,6 +50,7 @@ from common.model import (
 )
 from common.runs import UserError, apply_learning_rate, check_args, prepare_run_dir
 from common.state import BatchEnv
+from common.video import record_episode
 
 # Per-dataset values. c_offline and n_batch: the paper's GRPO-DT table (Table "domain-specific");
 # num_updates: ODT's per-environment pretraining lengths (REFERENCE.md section 1, "Decision on
@@ -159,6 +160,8 @@ class Args:
     """context length of the headline evaluation (preset: c_online, the context finetuning acts with)"""
     eval_train_context: bool = True
     """also evaluate at the training context c_offline and log it (eval/normalized_score_train_context)"""
+    capture_video: bool = False
+    """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
     log_every: int = 100
     """print a progress line every this many updates"""
     bf16: bool = False
@@ -457,5 +460,10 @@ if __name__ == "__main__":
     run_eval(args.num_updates)
     save(args.num_updates)
     print(f"checkpoint: {ckpt_path}")
+    if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
+        video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.eval_rtg,
+                               args.eval_context, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
+                               device)  # fmt: skip
+        print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
     if args.track:
         wandb.finish()

@@ -144,8 +144,10 @@ def flatten_antmaze_obs(obs: dict) -> np.ndarray:
     return np.concatenate([obs["achieved_goal"] + ANTMAZE_D4RL_XY_OFFSET, obs["observation"]]).astype(np.float64)
 
 
-def make_env(name: str) -> gym.Env:
+def make_env(name: str, render_mode: Optional[str] = None) -> gym.Env:
     """The environment for a dataset name, with D4RL's episode limit as the outer TimeLimit.
+
+    ``render_mode="rgb_array"`` renders offscreen (``--capture-video``; MuJoCo envs at 240 x 240).
 
     AntMaze ends an episode when the goal is reached (``continuing_task=False``, D4RL's eval mode)
     and starts at the maze's "r" cell with the goal near its "g" cell (plus gymnasium-robotics'
@@ -158,6 +160,10 @@ def make_env(name: str) -> gym.Env:
         kwargs["include_cfrc_ext_in_observation"] = False
     if spec.domain == "antmaze":
         kwargs.update(maze_map=ANTMAZE_UMAZE_MAP, continuing_task=False, reward_type="sparse")
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+        if spec.domain == "mujoco":
+            kwargs.update(width=240, height=240)
     with warnings.catch_warnings():
         # AntMaze_UMaze-v4 is the version Minari's D4RL antmaze data was recorded on; gymnasium
         # warns that v5 exists.
