@@ -52,6 +52,7 @@ from common.envs import DatasetError, get_spec
 from common.model import ContextWindow, build_optimizer, tanh_gaussian_entropy, tanh_gaussian_log_prob
 from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
 from common.state import BatchEnv
+from common.video import record_episode
 
 # Per-dataset values (docs/iql.md, implementation details 2-5). Yan et al.'s code is the source wherever its values
 # carry over (get_args.py defaults and the per-dataset flags of its readme.md commands, REFERENCE.md section 2):
@@ -196,6 +197,8 @@ class Args:
     """evaluate every this many iterations (project convention: every iteration)"""
     eval_episodes: int = 10
     """evaluation episodes (mean action, eval_rtg), batched"""
+    capture_video: bool = False
+    """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
     log_every: int = 100
     """print a progress line every this many critic pretraining steps"""
 
@@ -781,5 +784,10 @@ if __name__ == "__main__":
         if iteration % args.save_every == 0 or iteration == args.iterations:
             save(iteration)
     print(f"checkpoint: {run_ckpt}")
+    if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
+        video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.eval_rtg,
+                               args.eval_context, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
+                               device)  # fmt: skip
+        print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
     if args.track:
         wandb.finish()

@@ -62,6 +62,7 @@ from common.model import (
 )
 from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
 from common.state import BatchEnv
+from common.video import record_episode
 
 # Per-dataset values: Yan et al.'s published commands (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers,
 # readme.md "Commands for Reproducing Results"), with get_args.py's defaults where a command sets nothing. The
@@ -222,6 +223,8 @@ class Args:
     """evaluate every this many iterations (project convention: every iteration; ODT: 10)"""
     eval_episodes: int = 10
     """evaluation episodes (mean/deterministic action, eval_rtg), batched"""
+    capture_video: bool = False
+    """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
     log_every: int = 100
     """print a progress line every this many pretraining updates"""
 
@@ -870,5 +873,10 @@ if __name__ == "__main__":
         if iteration % args.save_every == 0 or iteration == args.iterations:
             save(iteration)
     print(f"checkpoint: {run_ckpt}")
+    if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
+        video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.eval_rtg,
+                               args.eval_context, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
+                               device, rtg_reward=lambda r: reward_transform(r, args.env_id))  # fmt: skip
+        print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
     if args.track:
         wandb.finish()

@@ -49,6 +49,7 @@ from common.model import (
 )
 from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
 from common.state import BatchEnv
+from common.video import record_episode
 
 # The paper's PPO-DT table (appendix, Table "ppo-domain-specific"), one row per dataset name.
 # Columns: n_batch, c_offline, c_online, g_online, K_PPO, lr_policy, lr_value, kappa_init.
@@ -170,6 +171,8 @@ class Args:
     """evaluation episodes after each iteration (mean action, g_online)"""
     bf16: bool = False
     """bf16 autocast for rollout forwards (the stored old log-probs always come from the update's fp32 forward)"""
+    capture_video: bool = False
+    """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
 
     # filled at runtime
     rtg_scale: float = 0.0
@@ -713,5 +716,10 @@ if __name__ == "__main__":
         if iteration % args.save_every == 0 or iteration == args.iterations:
             save(iteration)
     print(f"checkpoint: {run_ckpt}")
+    if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
+        video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.g_online,
+                               args.c_online, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
+                               device)  # fmt: skip
+        print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
     if args.track:
         wandb.finish()

@@ -12,7 +12,7 @@ requirements.txt is installed for it.
 from __future__ import annotations
 
 import os
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -27,12 +27,13 @@ FPS = 30
 @torch.no_grad()
 def record_episode(model, env_id: str, path: str, target_return: float, context: int, state_mean, state_std,
                    rtg_scale: float, seed: int, device, max_steps: Optional[int] = None,
-                   frame_skip: int = FRAME_SKIP) -> dict:  # fmt: skip
+                   frame_skip: int = FRAME_SKIP, rtg_reward: Optional[Callable] = None) -> dict:  # fmt: skip
     """Roll out one mean-action episode at target_return, write its frames to ``path`` (GIF).
 
     Returns {"return", "length", "frames", "path"}. The policy is the scripts' evaluation policy:
     a ContextWindow of ``context`` steps, states normalised by the pretraining statistics, the RTG
-    token (target_return - rewards so far) * rtg_scale.
+    token (target_return - rewards so far) * rtg_scale; with ``rtg_reward`` (odt_td3.py's reward
+    transform) the RTG counts transformed rewards, as that script's rollouts do. "return" is raw.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")  # read when the renderer is created, not at import
     import imageio.v3 as iio  # only here: a run without --capture-video needs no image writer
@@ -48,7 +49,8 @@ def record_episode(model, env_id: str, path: str, target_return: float, context:
         action = window.act(model, deterministic=True)[0].cpu().numpy()
         window.push_action([0], action)
         obs, reward, terminated, truncated, _ = env.step(action[0])
-        total, rtg, t, done = total + float(reward), rtg - float(reward), t + 1, terminated or truncated
+        spent = float(reward) if rtg_reward is None else float(rtg_reward(np.array([reward]))[0])
+        total, rtg, t, done = total + float(reward), rtg - spent, t + 1, terminated or truncated
         if t % frame_skip == 0 or done:
             frames.append(env.render())
         if not done:
