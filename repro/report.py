@@ -33,6 +33,19 @@ METRIC = "eval/normalized_score"
 DATA_SEED = 1  # a generated stand-in depends on the seed; the table shows seed 1's, the DT seed-1 run's data
 GENERATED_STEPS = "1000000"  # the scripts' default --generated-steps
 FINAL_EVALS = 3  # issue 13: "final = mean of the last 3 evaluations"
+DIAG_ITERS = 10  # the diagnostics table averages each run's last 10 iterations
+# (column, metric keys that fill it, first found): what explains a score that does not follow the paper
+DIAGNOSTICS = (
+    ("clip fraction", ("train/clip_frac",)),
+    ("KL", ("train/kl", "train/approx_kl")),
+    ("entropy", ("train/entropy",)),
+    ("kept fraction", ("sub/kept_fraction",)),
+    ("seq. log-ratio std", ("train/log_ratio_seq_std",)),
+    ("stale share", ("train/stale_fraction",)),
+    ("critic loss", ("train/critic_loss", "train/q_loss")),
+    ("value expl. var.", ("gae/explained_variance",)),
+    ("stochastic rollout return", ("rollout/full_return", "rollout/return")),
+)
 
 
 def read_rows(run_dir: str) -> list[dict]:
@@ -69,12 +82,19 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
     config_path = os.path.join(run_dir, "config.json")
     config = json.load(open(config_path)) if os.path.exists(config_path) else {}
     final = curve["y"][-1] if curve["pretraining"] else float(np.mean(online[-FINAL_EVALS:]))
+    tail = [r for r in read_rows(run_dir) if r.get("iteration", 0) > 0][-DIAG_ITERS:]
+    diag = {}
+    for column, keys in DIAGNOSTICS:
+        key = next((k for k in keys if any(k in r for r in tail)), None)
+        if key is not None:
+            diag[column] = float(np.mean([r[key] for r in tail if key in r]))
     return {
         "run_dir": run_dir,
         "finished": bool(progress.get("finished")),
         "iteration": progress.get("iteration", curve["iteration"][-1]),
         "final": final,
         "wall_s": marker.get("wall_s"),
+        "diag": diag,
         "best": max(online) if not bad else float("nan"),
         "env_steps": float(curve["env_steps"][-1]),
         "updates": progress.get("updates"),
@@ -148,6 +168,24 @@ def table_markdown(plan: Plan, cells: dict) -> str:
                 label = METHODS[method].label or method
                 cols = (dataset, label, final, best, steps, updates, wall, len(done), paper_s)
                 lines.append("| " + " | ".join(str(c) for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def diagnostics_markdown(plan: Plan, cells: dict) -> str:
+    """Per (dataset, method): each DIAGNOSTICS column's mean over a run's last DIAG_ITERS iterations, then over
+    finished seeds; '-' where the script does not log it (pretraining rows are left out)."""
+    head = "| dataset | method | " + " | ".join(c for c, _ in DIAGNOSTICS) + " |"
+    lines = [head, "|" + "---|" * (len(DIAGNOSTICS) + 2)]
+    shown = set()
+    for _, datasets, methods in plan.panels:
+        for dataset in datasets:
+            for method in methods:
+                done = [s for s in cells.get((dataset, method), []) if s["finished"] and not s["curve"]["pretraining"]]
+                if (dataset, method) in shown or not done:
+                    continue
+                shown.add((dataset, method))
+                row = [fmt(*mean_std(s["diag"].get(c) for s in done), digits=3) for c, _ in DIAGNOSTICS]
+                lines.append(f"| {dataset} | {METHODS[method].label or method} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -265,6 +303,9 @@ def write_report(plan: Plan, out_dir: str) -> list[str]:
         md += [table_markdown(plan, cells), ""]
         if art.directions:
             md += ["The paper's direction, for each comparison above:", *[f"- {d}" for d in art.directions], ""]
+        if any(s["finished"] and s["diag"] for runs in cells.values() for s in runs):
+            md += [f"Diagnostics (mean over each run's last {DIAG_ITERS} iterations, then mean ± std over seeds):", "",
+                   diagnostics_markdown(plan, cells), ""]  # fmt: skip
         if art.kind == "curves":
             for panel, datasets, methods in plan.panels:
                 if not datasets or not methods:

@@ -338,12 +338,14 @@ def test_a_run_dir_of_another_command_is_not_touched(tiny):
 
 # ---------------------------------------------------------------------------------------------
 # Report
-def fake_run(run, finals, env_step=100, updates=8, finished=True, wall_s=None):
-    """A run directory as a finetuning script leaves it: iteration 0 (pretrained) then one row per iteration."""
+def fake_run(run, finals, env_step=100, updates=8, finished=True, wall_s=None, extra=None):
+    """A run directory as a finetuning script leaves it: iteration 0 (pretrained) then one row per iteration
+    (``extra(i)``: more metrics for iteration i >= 1)."""
     os.makedirs(run.run_dir, exist_ok=True)
     with open(os.path.join(run.run_dir, "metrics.jsonl"), "w") as f:
         for i, y in enumerate(finals):
-            f.write(json.dumps({"iteration": i, "env_steps": i * env_step, "eval/normalized_score": y}) + "\n")
+            row = {"iteration": i, "env_steps": i * env_step, "eval/normalized_score": y}
+            f.write(json.dumps({**row, **(extra(i) if extra and i else {})}) + "\n")
     with open(os.path.join(run.run_dir, "config.json"), "w") as f:
         json.dump({"dataset_source": "generated:test"}, f)
     with open(os.path.join(run.run_dir, "repro.json"), "w") as f:
@@ -375,6 +377,28 @@ def test_report_builds_the_table_and_figures_from_run_dirs(tmp_path):
     paths = write_report(fig_plan, str(tmp_path / "out"))
     png = [p for p in paths if p.endswith(".png")]
     assert len(png) == 1 and open(png[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(png[0]) > 10_000
+
+
+def test_the_diagnostics_table_averages_each_runs_last_iterations(tmp_path):
+    """Per seed the mean of the last 10 iterations' value, then mean ± std over seeds; a metric the script does
+    not log is '-', and PPO-DT's approx_kl fills the KL column."""
+    runs_dir = str(tmp_path / "runs")
+    plan = build_plan("results", "paper", ["hopper-random-v2"], ["grpo_dt", "ppo_dt"], 2, runs_dir, check_tree=False)
+    runs = {(r.method, r.seed): r for r in plan.runs}
+    fake_run(runs[("grpo_dt", 1)], [1.0] * 13, extra=lambda i: {"train/clip_frac": float(i)})  # last 10: 3..12
+    fake_run(runs[("grpo_dt", 2)], [1.0] * 13, extra=lambda i: {"train/clip_frac": 2.0 * i})  # 6..24 -> 15
+    fake_run(runs[("ppo_dt", 1)], [1.0] * 3, extra=lambda i: {"train/approx_kl": 0.01 * i})  # 0.015
+    fake_run(runs[("ppo_dt", 2)], [1.0] * 3, extra=lambda i: {"train/approx_kl": 0.03 * i})  # 0.045
+    md = open(write_report(plan, str(tmp_path / "out"))[0]).read()
+    header = next(line for line in md.splitlines() if line.startswith("| dataset | method | clip fraction"))
+    columns = [c.strip() for c in header.strip("|").split("|")]
+
+    def cell(label, column):
+        row = [line for line in md.splitlines() if f"| {label} |" in line][-1]  # the diagnostics table comes last
+        return [c.strip() for c in row.strip("|").split("|")][columns.index(column)]
+
+    assert cell("GRPO-DT", "clip fraction") == "11.250 ± 3.750" and cell("GRPO-DT", "KL") == "-"
+    assert cell("PPO-DT", "KL") == "0.030 ± 0.015" and cell("PPO-DT", "clip fraction") == "-"
 
 
 def test_dataset_tables_are_computed_from_the_data(tmp_path, monkeypatch):
