@@ -312,7 +312,9 @@ def cache(tmp_path_factory):
 
 def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path, cache):
     pre = ["--pretrained-path", tiny_checkpoint]
-    full, stdout = run_script([*pre, "--iterations", "3"], tmp_path / "full", cache)
+    full, stdout = run_script([*pre, "--iterations", "3", "--capture-video"], tmp_path / "full", cache)
+    # recording the video changes no logged number: the resumed run below, made without it, must match
+    assert (tmp_path / "full" / "videos" / "final.gif").read_bytes()[:6] == b"GIF89a"
     assert [r["iteration"] for r in full] == [0, 1, 2, 3]
     assert all(np.isfinite(r["eval/normalized_score"]) for r in full)
     assert full[3]["env_steps"] > full[2]["env_steps"] > full[1]["env_steps"] >= 40  # min_env_steps each iteration

@@ -85,7 +85,8 @@ def test_resume_is_bitwise_the_uninterrupted_run(script, tiny_checkpoint, tmp_pa
     previous dual step entered the norm in an uninterrupted run and was absent after a resume."""
     length = LENGTH.get(script, "--iterations")
     total, stop = ("8", "4") if script == "pretrain_dt.py" else ("2", "1")
-    ok(run(script, [length, total], tmp_path / "full", cache, tiny_checkpoint))
+    # the uninterrupted run also records its videos (--capture-video), which must not change a logged number
+    ok(run(script, [length, total, "--capture-video"], tmp_path / "full", cache, tiny_checkpoint))
     ok(run(script, [length, stop, "--save-every", stop], tmp_path / "part", cache, tiny_checkpoint))
     out = ok(run(script, [length, total, "--resume"], tmp_path / "part", cache, tiny_checkpoint))
     assert "resumed from" in out.stdout
@@ -100,6 +101,11 @@ def test_resume_is_bitwise_the_uninterrupted_run(script, tiny_checkpoint, tmp_pa
     for key in ("torch_rng",):
         assert torch.equal(a[key], b[key])
     assert a["numpy_rng"] == b["numpy_rng"]
+    names = ["pretrained", "best", "final"] if script == "grpo_dt.py" else ["final"]
+    assert sorted(os.listdir(tmp_path / "full" / "videos")) == sorted(f"{n}.gif" for n in names)
+    for name in names:  # readable GIFs of more than one frame (common/video.py; tests/test_video.py checks content)
+        gif = (tmp_path / "full" / "videos" / f"{name}.gif").read_bytes()
+        assert gif[:6] == b"GIF89a" and gif.count(b"\x21\xf9\x04") >= 2  # graphic-control block: one per frame
 
 
 # ---- section 4: refusals, one line each, nothing lost ----------------------------------------------

@@ -50,35 +50,3 @@ def test_another_target_return_is_another_episode(tmp_path):
     b = record_episode(model, "hopper-medium-v2", str(tmp_path / "b.gif"), 9000.0, 1, mean, std, 1e-3, 3, "cpu")
     assert a["return"] != b["return"] and os.path.getsize(tmp_path / "a.gif") > 1000
 
-
-def test_every_script_writes_its_videos(tmp_path):
-    """--capture-video end to end: each script leaves readable GIFs of its policy in run_dir/videos."""
-    import subprocess
-    import sys
-
-    from tests.test_iql import TINY as IQL_TINY
-    from tests.test_run_dirs import ROOT, TINY
-
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
-
-    def run(script, flags, run_dir):
-        cmd = [sys.executable, os.path.join(ROOT, script), *flags, "--no-cuda", "--run-dir", str(run_dir),
-               "--capture-video"]  # fmt: skip
-        out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
-        assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
-        return out
-
-    pre = tmp_path / "pre"
-    run("pretrain_dt.py", ["--env-id", "hopper-random-v2", *TINY["pretrain_dt.py"], "--num-updates", "4"], pre)
-    ckpt = ["--pretrained-path", str(pre / "checkpoint.pt")]
-    for script in ("grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py", "odt_td3.py", "iql.py"):
-        flags = ["--env-id", "hopper-random-v2", "--iterations", "1"]
-        flags += IQL_TINY[2:-1] if script == "iql.py" else TINY[script]
-        flags += ckpt if script != "odt_td3.py" else ["--mode", "odt_td3"]  # ODT+TD3 pretrains its critic itself
-        run(script, flags, tmp_path / script)
-    videos = {pre: ["final"], tmp_path / "grpo_dt.py": ["pretrained", "best", "final"]}
-    videos.update({tmp_path / s: ["final"] for s in ("ppo_dt.py", "q_grpo_dt.py", "odt_td3.py", "iql.py")})
-    for run_dir, names in videos.items():
-        for name in names:
-            frames = iio.imread(str(run_dir / "videos" / f"{name}.gif"), index=None)
-            assert frames.ndim == 4 and len(frames) >= 2 and frames.shape[1:] == (240, 240, 3), (run_dir, name)
