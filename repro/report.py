@@ -9,6 +9,8 @@ deviation (numpy's, ddof=0) of the per-seed values.
   (``eval/normalized_score``, the D4RL score x100; one fixed-seed evaluation swings by several points
   from one iteration to the next); for pretrain_dt.py the last evaluation, the score of the checkpoint
   the finetuning methods start from;
+- start: the evaluation at iteration 0, the policy a finetuning run starts from (ODT and ODT+TD3: their own
+  pretraining's; the others: the shared DT checkpoint's, on the run's evaluation seeds);
 - best score: the highest evaluation after iteration 0 (iteration 0 is the pretrained policy's);
 - env steps and gradient updates: what the run used online (pretrain_dt.py: its offline updates);
 - wall time: the seconds the runner measured around the script, summed over its attempts (``repro.json``).
@@ -93,6 +95,7 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
         "finished": bool(progress.get("finished")),
         "iteration": progress.get("iteration", curve["iteration"][-1]),
         "final": final,
+        "start": None if curve["pretraining"] or curve["iteration"][0] != 0 else curve["y"][0],
         "wall_s": marker.get("wall_s"),
         "diag": diag,
         "best": max(online) if not bad else float("nan"),
@@ -139,9 +142,9 @@ def collect(plan: Plan) -> tuple[dict, list[str]]:
 def table_markdown(plan: Plan, cells: dict) -> str:
     """One row per (dataset, method): our mean ± std over finished seeds, the paper's Table 1 beside."""
     lines = [
-        f"| dataset | method | final score (mean of last {FINAL_EVALS}) | best score | env steps | gradient updates | "
-        "wall time (min) | seeds | paper (Table 1) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"| dataset | method | start (iteration 0) | final score (mean of last {FINAL_EVALS}) | best score | "
+        "env steps | gradient updates | wall time (min) | seeds | paper (Table 1) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     shown = set()  # a (dataset, method) that several panels share (the GRPO-DT baseline) is one row
     for _, datasets, methods in plan.panels:
@@ -166,7 +169,8 @@ def table_markdown(plan: Plan, cells: dict) -> str:
                     else (f"{paper[0]:.2f}" + (f" ± {paper[1]:.2f}" if paper[1] is not None else ""))
                 )
                 label = METHODS[method].label or method
-                cols = (dataset, label, final, best, steps, updates, wall, len(done), paper_s)
+                start = fmt(*mean_std(s["start"] for s in done))
+                cols = (dataset, label, start, final, best, steps, updates, wall, len(done), paper_s)
                 lines.append("| " + " | ".join(str(c) for c in cols) + " |")
     return "\n".join(lines)
 

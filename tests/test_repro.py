@@ -367,7 +367,8 @@ def test_report_builds_the_table_and_figures_from_run_dirs(tmp_path):
     cells = [c.strip() for c in row.strip("|").split("|")]
     # final = mean of the last 3 evaluations: 20 and 40; best 50 and 60; env steps 400 and 1200; updates 8 and
     # 16; wall time 2 and 4 min; the paper's 99.20 +- 3.80
-    assert cells[2:] == ["30.00 ± 10.00", "55.00 ± 5.00", "800 ± 400", "12 ± 4", "3.0 ± 1.0", "2", "99.20 ± 3.80"]
+    assert cells[2:] == ["2.00 ± 0.00", "30.00 ± 10.00", "55.00 ± 5.00", "800 ± 400", "12 ± 4", "3.0 ± 1.0", "2",
+                         "99.20 ± 3.80"]  # fmt: skip
     ppo = next(line for line in md.splitlines() if "| PPO-DT |" in line)
     assert "non-finite" in ppo and "| 1 |" in ppo  # the unfinished seed is left out, the NaN is not hidden
     assert "NON-FINITE" in md and "not finished" in md

@@ -49,4 +49,3 @@ def test_another_target_return_is_another_episode(tmp_path):
     a = record_episode(model, "hopper-medium-v2", str(tmp_path / "a.gif"), 100.0, 1, mean, std, 1e-3, 3, "cpu")
     b = record_episode(model, "hopper-medium-v2", str(tmp_path / "b.gif"), 9000.0, 1, mean, std, 1e-3, 3, "cpu")
     assert a["return"] != b["return"] and os.path.getsize(tmp_path / "a.gif") > 1000
-
