@@ -208,13 +208,13 @@ def curves_figure(panel_title: str, datasets: list[str], series: list[tuple[str,
     fig, axes = plt.subplots(len(datasets), 2, figsize=(11, 3.4 * len(datasets)), squeeze=False)
     for row, dataset in enumerate(datasets):
         ax_it, ax_env = axes[row]
-        for label, by_dataset in series:
+        for k, (label, by_dataset) in enumerate(series):  # one colour per method in every panel
             runs = [s for s in by_dataset.get(dataset, []) if s["curve"]["y"]]
             if not runs:
                 continue
             x, x_env, mean, std = seed_band(runs)
             for ax, xs in ((ax_it, x), (ax_env, x_env)):
-                (line,) = ax.plot(xs, mean, label=f"{label} ({len(runs)} seeds)")
+                (line,) = ax.plot(xs, mean, label=f"{label} ({len(runs)} seeds)", color=f"C{k % 10}")
                 ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
         if reference and dataset in reference:
             for ax in (ax_it, ax_env):
@@ -314,7 +314,11 @@ def write_report(plan: Plan, out_dir: str) -> list[str]:
             for panel, datasets, methods in plan.panels:
                 if not datasets or not methods:
                     continue
-                series = [(METHODS[m].label or m, {d: cells.get((d, m), []) for d in datasets}) for m in methods]
+                # finished finetuning runs only, as in the table: an unfinished seed would cut the band short, and a
+                # pretraining's curve (per update) is the dashed DT line, not a curve over iterations
+                series = [(METHODS[m].label or m, {d: [r for r in cells.get((d, m), []) if r["finished"]
+                                                       and not r["curve"]["pretraining"]] for d in datasets})
+                          for m in methods]  # fmt: skip
                 reference = {d: mean_std(s["final"] for s in cells.get((d, "dt"), []) if s["finished"])[0]
                              for d in datasets if cells.get((d, "dt"))}  # fmt: skip
                 png = os.path.join(out_dir, f"{name}_{panel.name}.png")
