@@ -5,7 +5,8 @@ and returns plain picklable data. A run directory made by the runner holds, besi
 script writes (config.json, metrics.jsonl, checkpoint.pt):
 
 - ``repro.json``: the command the run belongs to, written before it starts, and ``finished`` with the
-  counters read from its last checkpoint once it has finished;
+  counters read from its last checkpoint once it has finished; ``wall_s``, the seconds of the attempts
+  that returned (an attempt killed with the runner is not counted: the report's wall time is a floor);
 - ``repro.log``: the script's output, appended over restarts.
 
 "Finished" is what the scripts record in checkpoint.pt: pretrain_dt.py's ``finished`` flag, or the

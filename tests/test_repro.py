@@ -281,7 +281,10 @@ def test_a_run_killed_in_the_middle_resumes(tiny):
     with open(os.path.join(grpo.run_dir, "metrics.jsonl")) as f:
         iterations = [json.loads(line)["iteration"] for line in f]
     assert iterations == list(range(9))  # each iteration once, none lost, none repeated
-    assert read_marker(grpo.run_dir)["finished"]
+    marker = read_marker(grpo.run_dir)
+    assert marker["finished"]
+    # wall time sums the attempts that returned: the killed one never did, so only the resumed one counts
+    assert marker["wall_s"] == result.seconds > 0
 
 
 def tiny_dt_run(tiny):
