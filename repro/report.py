@@ -58,10 +58,11 @@ def read_rows(run_dir: str) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def read_curve(run_dir: str, metric: str = METRIC) -> dict[str, list[float]]:
-    """{'iteration': [...], 'env_steps': [...], 'y': [...]} over the rows of metrics.jsonl that carry ``metric``."""
+def read_curve(run_dir: str, metric: str = METRIC, rows: Optional[list[dict]] = None) -> dict[str, list[float]]:
+    """{'iteration', 'env_steps', 'y': lists, 'pretraining': bool} over the rows of metrics.jsonl that carry
+    ``metric`` (``rows``: those rows, already read)."""
     xs, steps, ys, pretraining = [], [], [], False
-    for row in read_rows(run_dir):
+    for row in rows if rows is not None else read_rows(run_dir):
         if metric in row:
             pretraining = "iteration" not in row  # pretrain_dt.py logs per update
             xs.append(row.get("iteration", row.get("update")))
@@ -74,7 +75,8 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
     """A run's final / best score, env steps, updates and curve; None when it has no metrics yet."""
     if not os.path.exists(os.path.join(run_dir, "metrics.jsonl")):
         return None
-    curve = read_curve(run_dir, metric)
+    rows = read_rows(run_dir)
+    curve = read_curve(run_dir, metric, rows)
     if not curve["y"]:
         return None
     marker = read_marker(run_dir) or {}
@@ -84,7 +86,7 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
     config_path = os.path.join(run_dir, "config.json")
     config = json.load(open(config_path)) if os.path.exists(config_path) else {}
     final = curve["y"][-1] if curve["pretraining"] else float(np.mean(online[-FINAL_EVALS:]))
-    tail = [r for r in read_rows(run_dir) if r.get("iteration", 0) > 0][-DIAG_ITERS:]
+    tail = [r for r in rows if r.get("iteration", 0) > 0][-DIAG_ITERS:]
     diag = {}
     for column, keys in DIAGNOSTICS:
         key = next((k for k in keys if any(k in r for r in tail)), None)
