@@ -83,6 +83,9 @@ class ReportArgs:
     """where `run` put the run directories"""
     out: Optional[str] = None
     """folder for the report (default <runs-dir>/<scale>/report)"""
+    embed: tuple[str, ...] = ()
+    """markdown files whose `<!-- repro:<artefact>:<table|summary|diagnostics> -->` ... `<!-- /repro -->` blocks get
+    this report's tables (docs/results.md and README.md carry the study's)"""
 
 
 @dataclass
@@ -130,7 +133,7 @@ def cmd_report(args: ReportArgs) -> int:
     plan = build_plan(args.artefact, args.scale, args.datasets, args.methods, args.seeds, args.runs_dir,
                       check_tree=False)  # fmt: skip
     out = args.out or os.path.join(args.runs_dir, args.scale, "report")
-    for path in write_report(plan, out):
+    for path in write_report(plan, out, args.embed):
         print(f"wrote {path}")
     return 0
 

@@ -11,5 +11,5 @@ for seeds in 1 2; do
     python -m repro run study-ablation --scale cpu --seeds "$seeds" --max-parallel 2
 done
 python -m repro run study --scale cpu --max-parallel 2  # seed 3 of the main comparison
-python -m repro report study --scale cpu --out docs/results
-python -m repro report study-ablation --scale cpu --out docs/results
+python -m repro report study --scale cpu --out docs/results --embed docs/results.md README.md
+python -m repro report study-ablation --scale cpu --out docs/results --embed docs/results.md

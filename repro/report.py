@@ -21,14 +21,15 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import sys
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
 from repro.execute import checkpoint_progress, read_marker
 from repro.paper import DATASET_STATS, TABLE1
-from repro.plan import Plan, merge_flags, parse_flags
+from repro.plan import Plan, PlanError, merge_flags, parse_flags
 from repro.registry import ADROIT, ANTMAZE, METHODS, MUJOCO, SCALES
 
 METRIC = "eval/normalized_score"
@@ -110,8 +111,12 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
 
 
 def mean_std(values) -> tuple[float, float]:
+    """Mean and std over the values given; the std is NaN for a single value (one seed has no spread to show,
+    and "± 0.00" would claim one)."""
     a = np.asarray([v for v in values if v is not None], dtype=float)
-    return (float(a.mean()), float(a.std())) if len(a) else (float("nan"), float("nan"))
+    if not len(a):
+        return float("nan"), float("nan")
+    return float(a.mean()), (float(a.std()) if len(a) > 1 else float("nan"))
 
 
 def fmt(mean: float, std: float, digits: int = 2) -> str:
@@ -119,7 +124,7 @@ def fmt(mean: float, std: float, digits: int = 2) -> str:
         return "-"  # no finished seed
     if not math.isfinite(mean):
         return "non-finite"
-    return f"{mean:,.{digits}f} ± {std:,.{digits}f}"
+    return f"{mean:,.{digits}f}" + ("" if math.isnan(std) else f" ± {std:,.{digits}f}")
 
 
 def collect(plan: Plan) -> tuple[dict, list[str]]:
@@ -175,6 +180,67 @@ def table_markdown(plan: Plan, cells: dict) -> str:
                 cols = (dataset, label, start, final, best, steps, updates, wall, len(done), paper_s)
                 lines.append("| " + " | ".join(str(c) for c in cols) + " |")
     return "\n".join(lines)
+
+
+def summary_markdown(plan: Plan, cells: dict) -> str:
+    """The compact view README shows: one row per method, one column per dataset, "start → final (best)" as means
+    over finished seeds, the final's ± std over seeds, and the seed count wherever it is short of the plan's."""
+    datasets = list(dict.fromkeys(d for _, ds, _ in plan.panels for d in ds))
+    methods = list(dict.fromkeys(m for _, _, ms in plan.panels for m in ms))
+    planned = {(r.dataset, r.method): 0 for r in plan.runs}
+    for r in plan.runs:
+        planned[(r.dataset, r.method)] += 1
+    lines = ["| method | " + " | ".join(f"{d}: start → final (best)" for d in datasets) + " |",
+             "|---|" + "---|" * len(datasets)]  # fmt: skip
+    for method in methods:
+        row = []
+        for dataset in datasets:
+            done = [s for s in cells.get((dataset, method), []) if s["finished"]]
+            if not done:
+                row.append("-")
+                continue
+            final = fmt(*mean_std(s["final"] for s in done))
+            start, best = mean_std(s["start"] for s in done)[0], mean_std(s["best"] for s in done)[0]
+            if any(s["nonfinite"] for s in done):
+                cell = "non-finite"
+            elif math.isnan(start):  # a pretraining: no iteration 0, its score is the checkpoint's
+                cell = f"{final} (pretrained)"
+            else:
+                cell = f"{start:.2f} → {final} ({best:.2f})"
+            if len(done) < planned.get((dataset, method), 0):
+                cell += f", {len(done)} of {planned[(dataset, method)]} seeds"
+            row.append(cell)
+        lines.append(f"| {METHODS[method].label or method} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+# A markdown file (docs/results.md, README.md) carries a generated table between two comments, and `report --embed`
+# rewrites what is between them, so the copies there cannot drift from the runs:
+#   <!-- repro:study:summary -->
+#   ...
+#   <!-- /repro -->
+BLOCK = re.compile(
+    r"(<!-- repro:(?P<artefact>[\w-]+):(?P<block>[\w-]+) -->\n)(?P<body>.*?)(?P<end><!-- /repro -->)", re.S
+)
+
+
+def embed_blocks(text: str, path: str, artefact: str, blocks: dict[str, str]) -> str:
+    """``text`` with every ``artefact`` block replaced by the generated one; PlanError when it names a block this
+    report does not make, or holds none of this artefact's."""
+    found = []
+
+    def replace(m: re.Match) -> str:
+        if m["artefact"] != artefact:
+            return m.group(0)
+        if m["block"] not in blocks:
+            raise PlanError(f"{path}: no block {m['block']!r} in the {artefact} report (it has {', '.join(blocks)})")
+        found.append(m["block"])
+        return m.group(1) + blocks[m["block"]] + "\n" + m["end"]
+
+    new = BLOCK.sub(replace, text)
+    if not found:
+        raise PlanError(f"{path} has no <!-- repro:{artefact}:<block> --> ... <!-- /repro --> block to fill")
+    return new
 
 
 def diagnostics_markdown(plan: Plan, cells: dict) -> str:
@@ -291,11 +357,13 @@ def dataset_stats_markdown(plan: Plan) -> str:
     return "\n".join(out)
 
 
-def write_report(plan: Plan, out_dir: str) -> list[str]:
-    """Write <out_dir>/<artefact>.md (and the figures' PNGs); returns the paths written."""
-    os.makedirs(out_dir, exist_ok=True)
+def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[str]:
+    """Write <out_dir>/<artefact>.md (and the figures' PNGs), and fill this artefact's blocks in each markdown file
+    of ``embed`` (see BLOCK); returns the paths written. A missing file or a wrong block raises PlanError before
+    anything is written."""
     name, art = plan.name, plan.artefact
     written = []
+    blocks: dict[str, str] = {}
     md = [f"# {art.caption} ({art.label}), {plan.scale_name} scale", ""]
     if art.why:
         md += [f"Environments: {art.why}", ""]
@@ -303,15 +371,26 @@ def write_report(plan: Plan, out_dir: str) -> list[str]:
         md += ["Not the paper's setting: small model, short runs, and offline stand-in data (sources below), so "
                "the paper's numbers are beside ours for orientation only.", ""]  # fmt: skip
     if art.kind == "datasets":
-        md.append(dataset_stats_markdown(plan))
+        blocks["table"] = dataset_stats_markdown(plan)
+        md.append(blocks["table"])
     else:
         cells, notes = collect(plan)
-        md += [table_markdown(plan, cells), ""]
+        blocks["table"], blocks["summary"] = table_markdown(plan, cells), summary_markdown(plan, cells)
+        md += [blocks["table"], ""]
         if art.directions:
             md += ["The paper's direction, for each comparison above:", *[f"- {d}" for d in art.directions], ""]
         if any(s["finished"] and s["diag"] for runs in cells.values() for s in runs):
+            blocks["diagnostics"] = diagnostics_markdown(plan, cells)
             md += [f"Diagnostics (mean over each run's last {DIAG_ITERS} iterations, then mean ± std over seeds):", "",
-                   diagnostics_markdown(plan, cells), ""]  # fmt: skip
+                   blocks["diagnostics"], ""]  # fmt: skip
+    embedded = {}  # every embed is checked before the first file is written: a mistake leaves the disk as it was
+    for path in embed:
+        if not os.path.isfile(path):
+            raise PlanError(f"--embed {path}: no such file")
+        with open(path) as f:
+            embedded[path] = embed_blocks(f.read(), path, name, blocks)
+    os.makedirs(out_dir, exist_ok=True)
+    if art.kind != "datasets":
         if art.kind == "curves":
             for panel, datasets, methods in plan.panels:
                 if not datasets or not methods:
@@ -342,7 +421,11 @@ def write_report(plan: Plan, out_dir: str) -> list[str]:
     path = os.path.join(out_dir, f"{name}.md")
     with open(path, "w") as f:
         f.write("\n".join(md))
-    return [path, *written]
+    for doc, text in embedded.items():
+        with open(doc + ".tmp", "w") as f:
+            f.write(text)
+        os.replace(doc + ".tmp", doc)  # a crash mid-write leaves the old file, not half of a new one
+    return [path, *written, *embedded]
 
 
 def plot_run_dirs(run_dirs, out: str, metric: str = METRIC, title: str = "") -> None:

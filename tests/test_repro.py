@@ -20,7 +20,7 @@ import repro.registry as registry
 from repro.execute import execute_run, read_marker
 from repro.launch import LaunchOptions, launch
 from repro.paper import TABLE1
-from repro.plan import REPO, build_plan, load_script, merge_flags, missing_reason
+from repro.plan import REPO, PlanError, build_plan, load_script, merge_flags, missing_reason
 from repro.report import seed_band, write_report
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
@@ -381,6 +381,44 @@ def test_report_builds_the_table_and_figures_from_run_dirs(tmp_path):
     paths = write_report(fig_plan, str(tmp_path / "out"))
     png = [p for p in paths if p.endswith(".png")]
     assert len(png) == 1 and open(png[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(png[0]) > 10_000
+
+
+def test_report_fills_its_blocks_in_a_markdown_file_and_nothing_else(tmp_path):
+    """`report --embed`: the copies of a table in docs/results.md and README.md are rewritten from the runs, text
+    and other artefacts' blocks around them are kept; one seed shows no "± 0.00" and says it is 1 of 2."""
+    runs_dir = str(tmp_path / "runs")
+    plan = build_plan("results", "paper", ["hopper-random-v2"], ["grpo_dt", "ppo_dt"], 2, runs_dir, check_tree=False)
+    runs = {(r.method, r.seed): r for r in plan.runs}
+    fake_run(runs[("grpo_dt", 1)], [2.0, 50.0, 10.0, 20.0, 30.0])
+    fake_run(runs[("grpo_dt", 2)], [4.0, 30.0, 20.0, 40.0, 60.0])
+    fake_run(runs[("ppo_dt", 1)], [3.0, 5.0, 7.0, 9.0])
+    doc = tmp_path / "doc.md"
+    before = ("# Our results\n\nSee below.\n<!-- repro:results:summary -->\nold rows\n<!-- /repro -->\nBetween.\n"
+              "<!-- repro:exp_main:table -->\nanother artefact's rows\n<!-- /repro -->\nThe end.\n")  # fmt: skip
+    doc.write_text(before)
+    assert str(doc) in write_report(plan, str(tmp_path / "out"), [str(doc)])
+    text = doc.read_text()
+    assert "old rows" not in text and "another artefact's rows" in text
+    assert text.startswith("# Our results\n\nSee below.\n<!-- repro:results:summary -->\n| method |")
+    assert text.endswith("<!-- /repro -->\nBetween.\n<!-- repro:exp_main:table -->\nanother artefact's rows\n"
+                         "<!-- /repro -->\nThe end.\n")  # fmt: skip
+    rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in text.splitlines() if "-DT |" in line}
+    # GRPO-DT: start (2+4)/2, final (20, 40) -> 30 ± 10, best (50, 60) -> 55; PPO-DT: one seed of two, no spread
+    assert rows == {"GRPO-DT": "3.00 → 30.00 ± 10.00 (55.00)", "PPO-DT": "3.00 → 7.00 (9.00), 1 of 2 seeds"}
+
+    # a mistake changes nothing on disk: a block this report does not make, a file without a block, a missing file
+    for bad_text, why in [("<!-- repro:results:curves -->\nx\n<!-- /repro -->\n", "no block 'curves'"),
+                          ("no blocks here\n", "has no <!-- repro:results:")]:  # fmt: skip
+        bad = tmp_path / "bad.md"
+        bad.write_text(bad_text)
+        with pytest.raises(PlanError, match=why):
+            write_report(plan, str(tmp_path / "out2"), [str(doc), str(bad)])
+        assert bad.read_text() == bad_text and doc.read_text() == text and not os.path.exists(tmp_path / "out2")
+    out = subprocess.run([sys.executable, "-m", "repro", "report", "results", "--scale", "paper", "--runs-dir",
+                          runs_dir, "--out", str(tmp_path / "out3"), "--embed", str(tmp_path / "nothere.md")],
+                         cwd=REPO, capture_output=True, text=True)  # fmt: skip
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "nothere.md: no such file" in out.stderr
+    assert not os.path.exists(tmp_path / "out3")
 
 
 def test_the_diagnostics_table_averages_each_runs_last_iterations(tmp_path):
