@@ -29,7 +29,7 @@ import numpy as np
 
 from repro.execute import checkpoint_progress, read_marker
 from repro.paper import DATASET_STATS, TABLE1
-from repro.plan import Plan, PlanError, merge_flags, parse_flags
+from repro.plan import REPO, Plan, PlanError, merge_flags, parse_flags
 from repro.registry import ADROIT, ANTMAZE, METHODS, MUJOCO, SCALES
 
 METRIC = "eval/normalized_score"
@@ -357,6 +357,13 @@ def dataset_stats_markdown(plan: Plan) -> str:
     return "\n".join(out)
 
 
+def portable(source: str) -> str:
+    """A dataset source as a published page should show it: paths beside the repository as ``../``, the home
+    directory as ``~``, so that the page names no machine's layout."""
+    beside = os.path.dirname(REPO) + os.sep
+    return source.replace(beside, ".." + os.sep).replace(os.path.expanduser("~") + os.sep, "~" + os.sep)
+
+
 def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[str]:
     """Write <out_dir>/<artefact>.md (and the figures' PNGs), and fill this artefact's blocks in each markdown file
     of ``embed`` (see BLOCK); returns the paths written. A missing file or a wrong block raises PlanError before
@@ -407,7 +414,7 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
                 written.append(png)
                 md += [f"![{panel.title}]({os.path.basename(png)})", ""]
         sources = sorted(
-            {(d, s["dataset_source"]) for (d, _), runs in cells.items() for s in runs if s["dataset_source"]}
+            {(d, portable(s["dataset_source"])) for (d, _), runs in cells.items() for s in runs if s["dataset_source"]}
         )
         if sources:
             md += ["Data:", *[f"- {d}: {src}" for d, src in sources], ""]

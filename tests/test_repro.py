@@ -21,7 +21,7 @@ from repro.execute import execute_run, read_marker
 from repro.launch import LaunchOptions, launch
 from repro.paper import TABLE1
 from repro.plan import REPO, PlanError, build_plan, load_script, merge_flags, missing_reason
-from repro.report import seed_band, write_report
+from repro.report import portable, seed_band, write_report
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
@@ -419,6 +419,16 @@ def test_report_fills_its_blocks_in_a_markdown_file_and_nothing_else(tmp_path):
                          cwd=REPO, capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "nothere.md: no such file" in out.stderr
     assert not os.path.exists(tmp_path / "out3")
+
+
+def test_the_published_data_sources_name_no_machines_layout():
+    shared = os.path.join(os.path.dirname(REPO), "shared", "data", "hopper.hdf5")
+    cache = os.path.join(os.path.expanduser("~"), ".cache", "puredt", "generated", "x.hdf5")
+    assert portable(f"d4rl-hdf5:{shared}") == "d4rl-hdf5:../shared/data/hopper.hdf5"
+    assert (
+        portable(f"generated:{cache} (uniform-random policy)")
+        == "generated:~/.cache/puredt/generated/x.hdf5 (uniform-random policy)"
+    )
 
 
 def test_the_diagnostics_table_averages_each_runs_last_iterations(tmp_path):
