@@ -195,18 +195,37 @@ def pretraining_data_identity(env_id: str, seed: int, flags: list[str]) -> str:
     return data_identity(env_id, dataset_path, minari_download, generated_steps, data_seed)
 
 
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The files whose code decides what a pretraining produces: the script, the model, the data it reads, the environment
+# it evaluates in. An edit to any of them (a fixed initialisation, say) must not reuse a model the old code trained.
+PRETRAINING_SOURCES = ("pretrain_dt.py", "common/model.py", "common/datasets.py", "common/envs.py")
+
+
+def pretraining_code_identity(root: Optional[str] = None) -> str:
+    """A hash of PRETRAINING_SOURCES' contents under ``root`` (default: this checkout). Byte for byte: even a
+    comment edit gets a new pretraining, the cheap side of the trade against silently reusing a model trained by
+    code that has since changed."""
+    digest = hashlib.sha1()
+    for name in PRETRAINING_SOURCES:
+        with open(os.path.join(root or REPO_ROOT, name), "rb") as f:
+            digest.update(name.encode() + b"\0" + f.read() + b"\0")
+    return digest.hexdigest()[:12]
+
+
 def pretrained_cache_dir(env_id: str, seed: int, pretrain_flags: str) -> tuple[list[str], str, str]:
     """(the flags split as a shell would, the cache folder of that pretraining, the data identity in its key).
 
-    The key hashes (dataset, seed, the flags re-joined with ``shlex.join``, so quoting does not matter, and
-    ``pretraining_data_identity``). A DatasetError for flags with an unclosed quote or no data to train on.
+    The key hashes (dataset, seed, the flags re-joined with ``shlex.join``, so quoting does not matter,
+    ``pretraining_data_identity`` and ``pretraining_code_identity``). A DatasetError for flags with an unclosed
+    quote or no data to train on.
     """
     try:
         flags = shlex.split(pretrain_flags)
     except ValueError as error:  # an unclosed quote
         raise DatasetError(f"--pretrain-flags {pretrain_flags!r}: {error}") from error
     identity = pretraining_data_identity(env_id, seed, flags)
-    key = hashlib.sha1(f"{env_id} {seed} {shlex.join(flags)} {identity}".encode()).hexdigest()[:10]
+    code = pretraining_code_identity()
+    key = hashlib.sha1(f"{env_id} {seed} {shlex.join(flags)} {identity} {code}".encode()).hexdigest()[:10]
     return flags, os.path.join(puredt_cache_root(), "pretrained", f"{env_id}__seed{seed}__{key}"), identity
 
 
@@ -226,8 +245,9 @@ def pretrained_checkpoint(env_id: str, seed: int, pretrain_flags: str = "", pret
 
     Without a path, ``pretrain_dt.py`` runs (as a subprocess, with ``pretrain_flags`` split as a shell would, so
     quoted paths work) and its checkpoint is cached under ``<PureDT cache>/pretrained/``, keyed by (dataset, seed,
-    flags, the identity of the data it reads: ``common.datasets.data_identity``). A fixed or replaced dataset file
-    therefore gets a new pretraining, never the old model. The key is shared by every finetuning script, so they
+    flags, the identity of the data it reads: ``common.datasets.data_identity``, and a hash of the pretraining's
+    code: ``pretraining_code_identity``). A fixed or replaced dataset file, or an edited model, therefore gets a
+    new pretraining, never the old model. The key is shared by every finetuning script, so they
     reuse each other's pretraining. An interrupted pretraining (its checkpoint not finished) resumes; a pretraining
     that failed (non-zero exit, e.g. a non-finite loss) is removed from the cache, and a cached checkpoint with
     non-finite weights is discarded. A missing path or unusable flags raise DatasetError (a one-line user error).

@@ -1,17 +1,20 @@
 """The pretraining cache cannot serve a stale or broken model (issue 9, section 3).
 
-``common.checkpoint.pretrained_checkpoint`` keys its cache by (dataset, seed, flags, the data's identity), splits
+``common.checkpoint.pretrained_checkpoint`` keys its cache by (dataset, seed, flags, the data's identity, the
+pretraining code's hash), splits
 ``--pretrain-flags`` as a shell would, and never keeps a run that failed or a checkpoint with non-finite weights.
 """
 
 import os
 import shlex
+import shutil
 
 import h5py
 import numpy as np
 import pytest
 import torch
 
+import common.checkpoint as checkpoint
 from common.checkpoint import load_checkpoint, pretrained_cache_dir, pretrained_checkpoint, save_checkpoint
 from common.datasets import data_identity
 from common.envs import DatasetError
@@ -86,6 +89,23 @@ def test_a_replaced_dataset_gets_a_new_pretraining_never_the_old_model(tmp_path,
     assert "pretraining first" in capfd.readouterr().out and second != first
     # a new key, so a new pretraining on the new file (the old entry is no longer reachable)
     assert os.path.dirname(second) != os.path.dirname(first) and os.path.exists(second)
+
+
+def test_a_model_trained_by_code_that_has_since_changed_is_not_reused(tmp_path, monkeypatch):
+    """Issue 8 fixed the model's initialisation; a pretraining cached before such a fix must not reach a finetuning
+    run after it. The key follows the pretraining's code: same code, same key; one edited line, a new key."""
+    root = tmp_path / "checkout"
+    for name in checkpoint.PRETRAINING_SOURCES:
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(os.path.join(checkpoint.REPO_ROOT, name), root / name)
+    monkeypatch.setattr(checkpoint, "REPO_ROOT", str(root))
+    flags = f"--dataset-path {shlex.quote(write_hopper_file(tmp_path / 'data.hdf5'))} {TINY}"
+    _, before, _ = pretrained_cache_dir("hopper-medium-v2", 1, flags)
+    assert pretrained_cache_dir("hopper-medium-v2", 1, flags)[1] == before
+    model = root / "common" / "model.py"
+    model.write_text(model.read_text().replace("nn.init.zeros_", "nn.init.ones_", 1) + "\n")
+    _, after, _ = pretrained_cache_dir("hopper-medium-v2", 1, flags)
+    assert after != before and os.path.dirname(after) == os.path.dirname(before)
 
 
 def test_a_failed_pretraining_is_not_cached(tmp_path, capfd):
