@@ -1,8 +1,8 @@
 """The pretraining cache cannot serve a stale or broken model (issue 9, section 3).
 
 ``common.checkpoint.pretrained_checkpoint`` keys its cache by (dataset, seed, flags, the data's identity, the
-pretraining code's hash), splits
-``--pretrain-flags`` as a shell would, and never keeps a run that failed or a checkpoint with non-finite weights.
+pretraining code's hash), splits ``--pretrain-flags`` as a shell would, and never keeps a run that failed or a
+checkpoint with non-finite weights.
 """
 
 import os
