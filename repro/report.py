@@ -23,6 +23,7 @@ import math
 import os
 import re
 import sys
+from collections import Counter
 from typing import Optional, Sequence
 
 import numpy as np
@@ -187,9 +188,7 @@ def summary_markdown(plan: Plan, cells: dict) -> str:
     over finished seeds, the final's ± std over seeds, and the seed count wherever it is short of the plan's."""
     datasets = list(dict.fromkeys(d for _, ds, _ in plan.panels for d in ds))
     methods = list(dict.fromkeys(m for _, _, ms in plan.panels for m in ms))
-    planned = {(r.dataset, r.method): 0 for r in plan.runs}
-    for r in plan.runs:
-        planned[(r.dataset, r.method)] += 1
+    planned = Counter((r.dataset, r.method) for r in plan.runs)
     lines = ["| method | " + " | ".join(f"{d}: start → final (best)" for d in datasets) + " |",
              "|---|" + "---|" * len(datasets)]  # fmt: skip
     for method in methods:
@@ -207,7 +206,7 @@ def summary_markdown(plan: Plan, cells: dict) -> str:
                 cell = f"{final} (pretrained)"
             else:
                 cell = f"{start:.2f} → {final} ({best:.2f})"
-            if len(done) < planned.get((dataset, method), 0):
+            if len(done) < planned[(dataset, method)]:
                 cell += f", {len(done)} of {planned[(dataset, method)]} seeds"
             row.append(cell)
         lines.append(f"| {METHODS[method].label or method} | " + " | ".join(row) + " |")
