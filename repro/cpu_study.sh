@@ -1,7 +1,7 @@
 #!/bin/bash
 # The CPU study of issue 13 (docs/results.md): one seed of everything at a time, so that a partial study
 # covers every method. Resumable: rerun it; finished runs are skipped, interrupted ones continue from their
-# checkpoint. About 5 hours on 2 cores; run it in the background with a log:
+# checkpoint. About 4.5 hours on 2 cores (measured 4 h 20 min, docs/results.md); run it in the background:
 #   nohup repro/cpu_study.sh >> runs/repro/study.log 2>&1 &
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=egl
 cd "$(dirname "$0")/.."
