@@ -293,7 +293,8 @@ def tiny_dt_run(tiny):
 
 
 def test_submitit_launcher_runs_a_job_through_its_local_executor(tiny):
-    pytest.importorskip("submitit")
+    import submitit  # noqa: F401 -- requirements-dev.txt installs it; a missing launcher is a failure, not a skip
+
     run = tiny_dt_run(tiny)
     opts = LaunchOptions("slurm", submitit_cluster="local", folder=str(tiny / "submitit"), slurm_time_min=10)
     (result,) = launch([run], opts, out=open(os.devnull, "w"))
@@ -303,7 +304,8 @@ def test_submitit_launcher_runs_a_job_through_its_local_executor(tiny):
 
 
 def test_slurm_flags_reach_the_sbatch_script(tmp_path, monkeypatch):
-    submitit = pytest.importorskip("submitit")
+    import submitit
+
     from repro.launch import submitit_parameters
 
     (tmp_path / "srun").write_text("#!/bin/sh\nexit 0\n")  # submitit looks for srun before it builds a script
@@ -320,7 +322,8 @@ def test_slurm_flags_reach_the_sbatch_script(tmp_path, monkeypatch):
 
 
 def test_ray_launcher_runs_a_job_on_a_local_ray(tiny):
-    pytest.importorskip("ray")
+    import ray  # noqa: F401 -- requirements-dev.txt installs it; a missing launcher is a failure, not a skip
+
     run = tiny_dt_run(tiny)
     (result,) = launch([run], LaunchOptions("ray", max_parallel=1), out=open(os.devnull, "w"))
     assert result.status == "done", result.message
@@ -454,7 +457,8 @@ def test_the_diagnostics_table_averages_each_runs_last_iterations(tmp_path):
 
 
 def test_dataset_tables_are_computed_from_the_data(tmp_path, monkeypatch):
-    h5py = pytest.importorskip("h5py")
+    import h5py
+
     path = str(tmp_path / "hopper.hdf5")
     rewards = np.array([1000.0, 1000.0, 1000.0, 500.0, 500.0], np.float32)  # episode returns 3000 and 1000
     with h5py.File(path, "w") as f:

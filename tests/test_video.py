@@ -3,6 +3,7 @@
 import ctypes.util
 import os
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
@@ -11,10 +12,11 @@ import grpo_dt
 from common.model import DecisionTransformer, DTConfig
 from common.video import FRAME_SKIP, record_episode
 
-iio = pytest.importorskip("imageio.v3")
 if os.environ.get("MUJOCO_GL", "egl") == "egl" and ctypes.util.find_library("EGL") is None:
-    # a system library (Debian/Ubuntu: libegl1), not a pip package; README's video section says so
-    pytest.skip("offscreen rendering needs libEGL, which this machine lacks", allow_module_level=True)
+    # The one skip left in the suite: libEGL is a system library (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri),
+    # which pip cannot install. .ci/run installs it where it may (root with apt-get); README's video section says so.
+    pytest.skip("offscreen rendering needs the system's libEGL (apt install libegl1 libegl-mesa0 libgl1-mesa-dri), "
+                "which this machine lacks", allow_module_level=True)  # fmt: skip
 
 
 def small_policy(seed: int, context: int) -> DecisionTransformer:
