@@ -1,0 +1,69 @@
+"""Speed work must not change what is computed: seeded tiny runs equal metrics recorded before it.
+
+The reference files in tests/data were written by the code as it was before the rollout, evaluation and
+update paths were made faster (commit a267163; tests/data/README.md has the commands). Each run here
+repeats one of those commands on the current tree and every metric the reference row holds must be
+equal exactly (float equality, not approx): the same seed gives bitwise-equal runs on one machine, and
+the faster code keeps the order of every floating-point operation. Keys a later version adds are ignored;
+wall-clock keys (time/*) were left out of the references.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA = os.path.join(ROOT, "tests", "data")
+CHECKPOINT = "speed_reference_pretrained.pt"  # a tiny DT pretrained on generated hopper-random data
+
+GRPO = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4",
+        "--l-traj", "3", "--l-eval", "10", "--n-batch", "8", "--n-updates", "2", "--eval-episodes", "2",
+        "--delta-r", "0.0", "--iterations", "3", "--no-cuda"]  # fmt: skip
+PPO = ["--env-id", "hopper-random-v2", "--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2",
+       "--eval-episodes", "2", "--value-hidden", "16", "--c-online", "2", "--iterations", "3", "--no-cuda"]  # fmt: skip
+RUNS = {  # reference file -> (script, flags)
+    "grpo_dt_reference_metrics.jsonl": ("grpo_dt.py", GRPO),
+    # context 3 (left-padded windows, shifting) and the environments in 2 worker processes
+    "grpo_dt_reference_metrics_c3_workers2.jsonl": ("grpo_dt.py", [*GRPO, "--c-online", "3", "--num-workers", "2"]),
+    "ppo_dt_reference_metrics.jsonl": ("ppo_dt.py", PPO),
+}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """All reference commands at once (in parallel: the test stays fast), -> {reference file: metric rows}."""
+    tmp = tmp_path_factory.mktemp("speed_reference")
+    ckpt = str(tmp / CHECKPOINT)
+    shutil.copy(os.path.join(DATA, CHECKPOINT), ckpt)
+    env = {**os.environ, "PUREDT_CACHE_DIR": str(tmp / "cache")}
+    procs = {}
+    for name, (script, flags) in RUNS.items():
+        cmd = [sys.executable, os.path.join(ROOT, script), *flags, "--pretrained-path", ckpt,
+               "--run-dir", str(tmp / name)]  # fmt: skip
+        procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                                       env=env)  # fmt: skip
+    rows = {}
+    for name, proc in procs.items():
+        out, err = proc.communicate()
+        assert proc.returncode == 0, out[-2000:] + err[-3000:]
+        with open(tmp / name / "metrics.jsonl") as f:
+            rows[name] = [json.loads(r) for r in f]
+    return rows
+
+
+@pytest.mark.parametrize("name", list(RUNS))
+def test_seeded_run_equals_the_reference_recorded_before_the_speed_work(runs, name):
+    with open(os.path.join(DATA, name)) as f:
+        reference = [json.loads(r) for r in f]
+    got = runs[name]
+    assert [r["iteration"] for r in got] == [r["iteration"] for r in reference]
+    assert len(reference[-1]) > 20  # the rows hold the update and sub-trajectory statistics, not only the score
+    for ref_row, row in zip(reference, got):
+        missing = sorted(set(ref_row) - set(row))
+        assert not missing, f"iteration {ref_row['iteration']}: keys gone: {missing}"
+        differ = {k: (v, row[k]) for k, v in ref_row.items() if row[k] != v}
+        assert not differ, f"{name} iteration {ref_row['iteration']}: (reference, now) {differ}"
