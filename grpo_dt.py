@@ -43,6 +43,7 @@ import torch
 import tyro
 
 from common.checkpoint import check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
+from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
 from common.model import (
     ContextWindow,
@@ -129,6 +130,9 @@ class Args:
     """checkpoint of pretrain_dt.py; without one, pretrain_dt.py runs first and its result is cached"""
     pretrain_flags: str = ""
     """extra flags for pretrain_dt.py when it runs here, written with '=': --pretrain-flags='--num-updates 300'"""
+    download: bool = False
+    """fetch D4RL's file for --env-id into D4RL's cache (~/.d4rl/datasets) first, unless it is there (needs network);
+    the pretraining reads it there"""
     iterations: int = 200
     """outer iterations T of Algorithm 1 (paper: unspecified; an argument)"""
     n_full: Optional[int] = None
@@ -650,6 +654,8 @@ if __name__ == "__main__":
         if args.reinformer_return_grad and args.backbone != "reinformer":
             raise DatasetError("--reinformer-return-grad needs --backbone reinformer")
         flags = args.pretrain_flags + (f" --backbone {args.backbone}" if args.backbone != "dt" else "")
+        if args.download:
+            download_d4rl(args.env_id)  # before the pretraining's cache key, which names the data the pretraining finds
         ckpt_file = pretrained_checkpoint(args.env_id, args.seed, flags.strip(), args.pretrained_path, args.cuda)
     except (DatasetError, UserError) as e:
         sys.exit(f"error: {e}")

@@ -129,6 +129,9 @@ class Args:
     """a D4RL-format HDF5 file to use instead of looking up the dataset (also passed to pretrain_dt.py)"""
     minari_download: bool = False
     """allow downloading the matching Minari dataset (needs network)"""
+    download: bool = False
+    """fetch D4RL's file for --env-id into D4RL's cache (~/.d4rl/datasets) first, unless it is there (needs network);
+    the pretraining reads it there"""
     generated_steps: int = DEFAULT_GENERATED_STEPS
     """size of the generated stand-in for *-random-* names when no D4RL data is found"""
     pretrained_path: Optional[str] = None
@@ -558,8 +561,9 @@ if __name__ == "__main__":
         resume_from = prepare_run_dir(args, runtime=("dataset_source", "context", "rtg_scale", "eval_context",
                                                      "critic_pretrain_steps"))  # refuses to lose a run  # fmt: skip
         offline, args.dataset_source = load_trajectories(
-            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed
-        )
+            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed,
+            download=args.download,
+        )  # fmt: skip
         ckpt_file = pretrained_checkpoint(args.env_id, args.seed, pretrain_flags_for(args), args.pretrained_path,
                                           args.cuda)  # fmt: skip
     except (DatasetError, UserError) as e:

@@ -147,6 +147,8 @@ class Args:
     """a D4RL-format HDF5 file to use instead of looking up the dataset"""
     minari_download: bool = False
     """allow downloading the matching Minari dataset (needs network)"""
+    download: bool = False
+    """fetch D4RL's file for --env-id into D4RL's cache (~/.d4rl/datasets) first, unless it is there (needs network)"""
     generated_steps: int = 1_000_000
     """size of the generated stand-in for *-random-* names when no D4RL data is found"""
     pretrained_path: Optional[str] = None
@@ -639,8 +641,9 @@ if __name__ == "__main__":
             raise DatasetError(f"--pretrained-path: pretrain_dt.py trains on raw rewards, ODT on {spec.family} on "
                                "transformed ones (reward_transform); pretrain here instead")  # fmt: skip
         offline, args.dataset_source = load_trajectories(
-            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed
-        )
+            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed,
+            download=args.download,
+        )  # fmt: skip
     except (DatasetError, UserError) as e:
         sys.exit(f"error: {e}")
 

@@ -118,6 +118,8 @@ class Args:
     """a D4RL-format HDF5 file to use instead of looking up the dataset"""
     minari_download: bool = False
     """allow downloading the matching Minari dataset (needs network)"""
+    download: bool = False
+    """fetch D4RL's file for --env-id into D4RL's cache (~/.d4rl/datasets) first, unless it is there (needs network)"""
     generated_steps: int = 1_000_000
     """size of the generated stand-in for *-random-* names when no D4RL data is found"""
     num_updates: Optional[int] = None
@@ -300,8 +302,9 @@ if __name__ == "__main__":
         prepare_run_dir(args, runtime=("dataset_source",))  # refuses to lose a run; checks a resume's flags
         spec = get_spec(args.env_id)
         trajectories, args.dataset_source = load_trajectories(
-            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed
-        )
+            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed,
+            download=args.download,
+        )  # fmt: skip
     except (DatasetError, UserError) as e:
         sys.exit(f"error: {e}")
     print("resolved config:", json.dumps(asdict(args), indent=None))

@@ -43,7 +43,7 @@ import torch.nn.functional as F
 import tyro
 
 from common.checkpoint import check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
-from common.datasets import load_trajectories, returns_to_go
+from common.datasets import check_dataset_file, download_d4rl, load_trajectories, returns_to_go
 from common.envs import DatasetError, get_spec
 from common.model import (
     ContextWindow,
@@ -146,6 +146,9 @@ class Args:
     """offline data the critic pretrains on and its replay starts with (default: the checkpoint's data source)"""
     minari_download: bool = False
     """allow downloading the matching Minari dataset for the offline data (needs network)"""
+    download: bool = False
+    """fetch D4RL's file for --env-id into D4RL's cache (~/.d4rl/datasets) first, unless it is there (needs network);
+    the pretraining reads it there"""
     generated_steps: int = 1_000_000
     """size of the generated stand-in for *-random-* names when the checkpoint's data cannot be found"""
     iterations: int = 200
@@ -728,8 +731,10 @@ if __name__ == "__main__":
         validate_args(args)
         prepare_run_dir(args, runtime=("rtg_scale",))  # refuses to lose a run; checks a resume's flags
         spec = get_spec(args.env_id)
-        if args.dataset_path is not None and not os.path.isfile(args.dataset_path):
-            raise DatasetError(f"--dataset-path {args.dataset_path} does not exist")
+        if args.dataset_path is not None:
+            check_dataset_file(args.dataset_path)  # before minutes of pretraining: a directory, a missing file
+        if args.download:
+            download_d4rl(args.env_id)  # before the pretraining's cache key, which names the data the pretraining finds
         ckpt_file = pretrained_checkpoint(args.env_id, args.seed, args.pretrain_flags, args.pretrained_path, args.cuda)
         pre_source = torch.load(ckpt_file, map_location="cpu", weights_only=False).get("dataset_source")
         # the offline data: the critic pretrains on it and its transition replay starts with it (section 5)

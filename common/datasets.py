@@ -13,7 +13,7 @@ A trajectory is a plain dict of numpy arrays, one row per environment step:
 
 1. ``--dataset-path FILE``: a D4RL HDF5 file given explicitly;
 2. D4RL's own cache, ``$D4RL_DATASET_DIR/<file name>`` (default ``~/.d4rl/datasets``), where ``d4rl`` and
-   the download links below put it;
+   ``--download`` (``download_d4rl``, from D4RL's addresses in ``common.download``) put it;
 3. a local Minari dataset (Adroit and AntMaze only), downloaded first with ``--minari-download``;
 4. for ``*-random-*`` names only, a generated stand-in: a uniform-random policy in our own environment, written in
    D4RL's layout to a cache kept apart from D4RL's (``~/.cache/puredt/generated``), so that no one mistakes it for
@@ -42,6 +42,7 @@ import minari
 import numpy as np
 import torch
 
+from common.download import d4rl_url, download_file
 from common.envs import ANTMAZE_D4RL_XY_OFFSET, DatasetError, DatasetSpec, get_spec, make_env, puredt_cache_root
 from common.model import ACTION_CLAMP
 
@@ -49,13 +50,9 @@ from common.model import ACTION_CLAMP
 STATE_STD_EPS = 1e-6
 # D4RL's observations for ant hold 27 numbers and then 84 contact forces; our Ant-v5 leaves the forces out.
 D4RL_ANT_OBS_DIM = 111
-# Where D4RL downloads each domain's files (the cache file name is the last part of the address).
-D4RL_URL_FOLDERS = {
-    "mujoco": "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2",
-    "adroit": "http://rail.eecs.berkeley.edu/datasets/offline_rl/hand_dapg_v1",
-    "antmaze": "http://rail.eecs.berkeley.edu/datasets/offline_rl/ant_maze_v2",
-}
-D4RL_REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+# 'timeouts' is not among them: D4RL's older releases have none, and D4RL's own loaders (qlearning_dataset,
+# sequence_dataset in d4rl/__init__.py) then end an episode at the environment's time limit (read_d4rl_hdf5).
+D4RL_REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 # Actions may lie outside the action space by at most what the model's clamp before atanh absorbs
 # (ODT clamps to +-(1 - 1e-6)): more is not a rounding error but data for another action space.
 ACTION_BOUND_TOLERANCE = 1.0 - ACTION_CLAMP
@@ -77,6 +74,21 @@ def d4rl_cache_path(spec: DatasetSpec) -> str:
     return os.path.join(os.path.expanduser(folder), spec.d4rl_filename)
 
 
+def download_d4rl(name: str, base_url: str | None = None) -> str:
+    """``--download``: D4RL's file for ``name`` in D4RL's cache (``d4rl_cache_path``), fetched unless it is there.
+
+    From D4RL's address (``common.download.d4rl_url``; ``base_url`` or ``$PUREDT_D4RL_URL_BASE`` replaces its
+    host), resumable, moved into place only when complete and read as ``read_d4rl_hdf5`` reads it: a truncated,
+    HTML or malformed file is a ``DatasetError`` and is not left in the cache. Returns the file's path.
+    """
+    spec = get_spec(name)
+    path = d4rl_cache_path(spec)
+    if os.path.isfile(path):
+        print(f"--download: {path} is there already")
+        return path
+    return download_file(d4rl_url(name, base_url), path, lambda part: read_d4rl_hdf5(part, spec), spec.d4rl_filename)
+
+
 def generated_cache_dir(cache_dir: str | None = None) -> str:
     """The folder of generated stand-ins: ``cache_dir`` if given (it holds the files itself), else
     ``<PureDT cache>/generated``."""
@@ -90,9 +102,8 @@ def generated_path(name: str, n_steps: int, seed: int, cache_dir: str | None = N
 
 def how_to_get(spec: DatasetSpec) -> str:
     """One sentence on where to get the real data for ``spec``."""
-    url = f"{D4RL_URL_FOLDERS[spec.domain]}/{spec.d4rl_filename}"
-    text = f"download D4RL's {url} into {os.path.dirname(d4rl_cache_path(spec))} (or set D4RL_DATASET_DIR)"
-    text += ", or pass --dataset-path FILE"
+    text = f"pass --download to fetch D4RL's {d4rl_url(spec.name)} into {os.path.dirname(d4rl_cache_path(spec))}"
+    text += " (or set D4RL_DATASET_DIR), or pass --dataset-path FILE"
     if spec.minari_id is not None:
         text += f", or fetch Minari's {spec.minari_id} with --minari-download (needs the network and huggingface_hub)"
     return text
@@ -194,17 +205,46 @@ def split_episodes(data: dict, terminals: np.ndarray, timeouts: np.ndarray) -> l
     return [{key: value[start:end] for key, value in data.items()} for start, end in zip(starts, ends)]
 
 
-def read_d4rl_hdf5(path: str, spec: DatasetSpec) -> list[dict]:
-    """Read a file in D4RL's HDF5 layout and split it into trajectories.
-
-    Required keys: observations, actions, rewards, terminals, timeouts. Read when present: next_observations,
-    infos/qpos, infos/qvel. D4RL's 111-number ant observations are cut to their first 27 (spec.obs_dim); any other
-    width that differs from the spec is an error. Every error is a ``DatasetError`` that names the file.
-    """
+def check_dataset_file(path: str) -> None:
+    """A ``DatasetError`` unless ``path`` is a file (``--dataset-path``: a directory or a missing path is a typo)."""
     if os.path.isdir(path):
-        raise DatasetError(f"{path} is a directory; --dataset-path takes a D4RL HDF5 file")
+        raise DatasetError(f"--dataset-path {path} is a directory, not a dataset file (a D4RL HDF5 file)")
     if not os.path.isfile(path):
         raise DatasetError(f"dataset file not found: {path}")
+
+
+def time_limit_timeouts(terminals: np.ndarray, max_episode_steps: int) -> np.ndarray:
+    """Time-outs [N] bool for a file without them: the last step of every ``max_episode_steps`` steps without a
+    terminal, counted from the file's start and from the step after each terminal.
+
+    D4RL's loaders do this for its older files (``final_timestep = episode_step == env._max_episode_steps - 1``
+    in qlearning_dataset and sequence_dataset, d4rl/__init__.py). Their counter restarts at 1, not 0, after some
+    episode ends (it is reset and then incremented), so their later episodes are one step short of the limit; here
+    every episode that times out has exactly ``max_episode_steps`` steps, the environment's TimeLimit.
+    """
+    n = len(terminals)
+    first = np.ones(n, bool)  # True where an episode starts after a terminal (and at row 0)
+    first[1:] = terminals[:-1]
+    start = np.maximum.accumulate(np.where(first, np.arange(n), 0))  # row where the stretch since a terminal began
+    step = np.arange(n) - start  # [N] steps since that row; a time-out does not restart it (every limit steps)
+    return ((step + 1) % max_episode_steps == 0) & ~terminals
+
+
+def read_d4rl_hdf5(path: str, spec: DatasetSpec) -> list[dict]:
+    """Read a file in D4RL's HDF5 layout and split it into trajectories (``_read_d4rl``)."""
+    return _read_d4rl(path, spec)[0]
+
+
+def _read_d4rl(path: str, spec: DatasetSpec) -> tuple[list[dict], str]:
+    """(trajectories, a note for the log line: "" or how episodes end in a file without time-outs).
+
+    Required keys: observations, actions, rewards, terminals. Read when present: timeouts, next_observations,
+    infos/qpos, infos/qvel. Without timeouts (D4RL's older releases), episodes end at terminals and every
+    ``spec.max_episode_steps`` steps (``time_limit_timeouts``), as D4RL's own loaders end them. D4RL's 111-number
+    ant observations are cut to their first 27 (spec.obs_dim); any other width that differs from the spec is an
+    error. Every error is a ``DatasetError`` that names the file.
+    """
+    check_dataset_file(path)
     try:
         with h5py.File(path, "r") as f:
             missing = [key for key in D4RL_REQUIRED_KEYS if key not in f]
@@ -223,7 +263,9 @@ def read_d4rl_hdf5(path: str, spec: DatasetSpec) -> list[dict]:
                 "actions": f["actions"][()],
                 "rewards": f["rewards"][()].reshape(-1),  # some files store [N, 1]
             }
-            flags = {"terminals": f["terminals"][()].reshape(-1), "timeouts": f["timeouts"][()].reshape(-1)}
+            flags = {"terminals": f["terminals"][()].reshape(-1)}
+            if "timeouts" in f:
+                flags["timeouts"] = f["timeouts"][()].reshape(-1)
             if "next_observations" in f:
                 data["next_observations"] = read_observations("next_observations")
             for key in ("qpos", "qvel"):
@@ -235,14 +277,22 @@ def read_d4rl_hdf5(path: str, spec: DatasetSpec) -> list[dict]:
     _check_width(data["observations"], spec.obs_dim, path, "observations")
     _check_width(data["actions"], spec.act_dim, path, "actions")
     _check_lengths({**data, **flags}, path)
-    terminals, timeouts = flags["terminals"].astype(bool), flags["timeouts"].astype(bool)
+    terminals, note = flags["terminals"].astype(bool), ""
+    if "timeouts" in flags:
+        timeouts = flags["timeouts"].astype(bool)
+    else:
+        timeouts = time_limit_timeouts(terminals, spec.max_episode_steps)
+        note = (
+            f"no 'timeouts' in the file (an older D4RL release): episodes end at terminals and every "
+            f"{spec.max_episode_steps} steps, the environment's time limit, as D4RL's loader ends them"
+        )
     validate_dataset(data, terminals | timeouts, spec, path)  # rows are the file's rows
 
     for key in ("observations", "actions", "rewards", "next_observations"):
         if key in data:
             data[key] = data[key].astype(np.float32, copy=False)
     data["terminals"] = terminals
-    return split_episodes(data, terminals, timeouts)
+    return split_episodes(data, terminals, timeouts), note
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -486,22 +536,29 @@ def load_trajectories(
     generated_steps: int = DEFAULT_GENERATED_STEPS,
     seed: int = 0,
     cache_dir: str | None = None,
+    download: bool = False,
 ) -> tuple[list[dict], str]:
     """The trajectories of D4RL dataset ``name`` and a one-line description of where they came from.
 
-    Sources, in order (module docstring, ``find_source``): ``dataset_path``, D4RL's cache, a local (or, with
-    ``minari_download``, downloaded) Minari dataset, and for ``*-random-*`` names a generated stand-in of
-    ``generated_steps`` steps made with ``seed`` and kept in ``cache_dir`` (reused when present). Every source is
-    checked by ``validate_dataset``. AntMaze's 1-step trajectories are dropped, as ODT+TD3 does (paper footnote).
-    Raises ``UnknownDatasetError`` for an unknown name and ``DatasetError`` when no source has the data or the
-    data is malformed.
+    Sources, in order (module docstring, ``find_source``): ``dataset_path``, D4RL's cache (with ``download``,
+    fetched there first when missing: ``download_d4rl``), a local (or, with ``minari_download``, downloaded) Minari
+    dataset, and for ``*-random-*`` names a generated stand-in of ``generated_steps`` steps made with ``seed`` and
+    kept in ``cache_dir`` (reused when present). Every source is checked by ``validate_dataset``. AntMaze's 1-step
+    trajectories are dropped, as ODT+TD3 does (paper footnote). Raises ``UnknownDatasetError`` for an unknown name
+    and ``DatasetError`` when no source has the data or the data is malformed.
     """
     spec = get_spec(name)
+    if download:
+        if dataset_path is not None:
+            raise DatasetError("--download fetches D4RL's file for --env-id into D4RL's cache, but --dataset-path "
+                               f"{dataset_path} names the file to read: pass one of the two")  # fmt: skip
+        download_d4rl(name)
     kind, where = find_source(name, dataset_path, minari_download, generated_steps, seed, cache_dir)
+    note = ""
     if kind == "d4rl-hdf5":
-        trajectories, source = read_d4rl_hdf5(where, spec), f"d4rl-hdf5:{os.path.abspath(where)}"
+        (trajectories, note), source = _read_d4rl(where, spec), f"d4rl-hdf5:{os.path.abspath(where)}"
     elif kind == "d4rl-cache":
-        trajectories, source = read_d4rl_hdf5(where, spec), f"d4rl-cache:{where}"
+        (trajectories, note), source = _read_d4rl(where, spec), f"d4rl-cache:{where}"
     elif kind == "minari":
         trajectories, source = read_minari(where, spec, minari_download), f"minari:{where}"
         if trajectories is None:  # the folder is there but Minari does not know the dataset
@@ -519,7 +576,10 @@ def load_trajectories(
     if not trajectories:
         raise DatasetError(f"{source}: no trajectories")
     n_steps = sum(len(trajectory["rewards"]) for trajectory in trajectories)
-    print(f"dataset {name}: {len(trajectories)} trajectories, {n_steps} steps, from {source}")
+    print(
+        f"dataset {name}: {len(trajectories)} trajectories, {n_steps} steps, from {source}"
+        + (f"; {note}" if note else "")
+    )
     return trajectories, source
 
 

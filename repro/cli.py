@@ -16,7 +16,7 @@ from typing import Literal, Optional
 
 import tyro
 
-from repro.plan import PlanError, build_plan
+from repro.plan import PlanError, build_plan, missing_data_paths
 from repro.registry import ARTEFACTS, SCALES
 
 ArtefactName = Literal[tuple(ARTEFACTS)]  # type: ignore[valid-type]
@@ -101,6 +101,8 @@ def cmd_run(args: RunArgs) -> int:
                       args.track, args.wandb_project_name, args.wandb_entity)  # fmt: skip
     for line in plan.left_out:
         print(f"[repro] note: {line}")
+    for line in missing_data_paths(plan):  # each run that reads it would fail on it
+        print(f"[repro] warning: {line}", file=sys.stderr)
     runs = [r for r in plan.runs if r.key not in plan.skipped]
     if plan.artefact.kind == "datasets":
         print(

@@ -130,6 +130,32 @@ def missing_reason(script: str, flags, repo: str = REPO) -> Optional[str]:
     return None
 
 
+DATA_PATH_FLAGS = ("--dataset-path",)
+"""Flags whose value is a data file a run reads (also inside a --pretrain-flags string)."""
+
+
+def missing_data_paths(plan: "Plan") -> list[str]:
+    """One line per data file the plan's runs name (``DATA_PATH_FLAGS``) that does not exist, with how many runs
+    read it: a dry run must say so before a real run fails on it, once per run. Relative paths are read from the
+    repository root, where the runs start."""
+    readers: dict[str, list[str]] = {}
+    for run in plan.runs:
+        flags = parse_flags(run.argv)
+        values = [v for f in DATA_PATH_FLAGS for v in flags.get(f, [])[:1]]
+        for inner in flags.get("--pretrain-flags", [])[:1]:
+            inner_flags = parse_flags(shlex.split(inner))
+            values += [v for f in DATA_PATH_FLAGS for v in inner_flags.get(f, [])[:1]]
+        for value in values:
+            readers.setdefault(value, []).append(run.key)
+    lines = []
+    for path, keys in readers.items():
+        full = os.path.join(plan.runs[0].repo, path)  # an absolute path stays as it is
+        if not os.path.isfile(full):
+            what = "is a directory, not a dataset file" if os.path.isdir(full) else "does not exist"
+            lines.append(f"data file {path} {what}: {len(keys)} run(s) read it with --dataset-path, e.g. {keys[0]}")
+    return lines
+
+
 @dataclass
 class Plan:
     name: str

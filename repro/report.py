@@ -381,6 +381,11 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
         md.append(blocks["table"])
     else:
         cells, notes = collect(plan)
+        if not any(cells.values()):  # a table of "-" alone would look like a report; nothing is written
+            root = os.path.dirname(plan.runs[0].run_dir) if plan.runs else "the runs directory"
+            raise PlanError(f"no runs found under {root}: none of the {len(plan.runs)} run directories {name} reads "
+                            f"has an evaluation yet (`python -m repro run {name} --scale {plan.scale_name}` makes "
+                            "them; --runs-dir says where they are)")  # fmt: skip
         blocks["table"], blocks["summary"] = table_markdown(plan, cells), summary_markdown(plan, cells)
         md += [blocks["table"], ""]
         if art.directions:

@@ -1,6 +1,8 @@
 """Tests of common/datasets.py on files made here in D4RL's and Minari's formats (no dataset host is reachable)."""
 
 import os
+import subprocess
+import sys
 import warnings
 
 import h5py
@@ -122,11 +124,39 @@ def test_d4rl_wrong_action_width(tmp_path):
 
 def test_d4rl_missing_key_is_named(tmp_path):
     arrays = hopper_arrays()
-    del arrays["timeouts"]
-    path = tmp_path / "no_timeouts.hdf5"
+    del arrays["terminals"]
+    path = tmp_path / "no_terminals.hdf5"
     write_d4rl(str(path), **arrays)
-    with pytest.raises(DatasetError, match="missing key.*timeouts"):
+    with pytest.raises(DatasetError, match="missing key.*terminals"):
         load_trajectories("hopper-medium-v2", dataset_path=str(path))
+
+
+def test_a_file_without_timeouts_ends_episodes_at_terminals_and_at_the_time_limit(tmp_path, capsys):
+    """D4RL's older releases have no 'timeouts'; D4RL's loaders then end an episode at a terminal or after the
+    environment's max_episode_steps steps (hopper: 1000). Rows 0..2499 with terminals at rows 1499 and 1999:
+    episodes [0, 1000) time-out, [1000, 1500) terminal, [1500, 2000) terminal, [2000, 2500) cut by the file's end."""
+    n = 2500
+    rng = np.random.default_rng(0)
+    terminals = np.zeros(n, bool)
+    terminals[[1499, 1999]] = True
+    path = tmp_path / "hopper_medium-v0.hdf5"
+    write_d4rl(str(path), observations=rng.normal(size=(n, 11)).astype(np.float32),
+               actions=rng.uniform(-1, 1, size=(n, 3)).astype(np.float32), rewards=np.arange(n, dtype=np.float32),
+               terminals=terminals)  # fmt: skip
+    trajectories, _ = load_trajectories("hopper-medium-v2", dataset_path=str(path))
+    firsts = [int(t["rewards"][0]) for t in trajectories]  # reward = row: the row each episode starts at
+    assert firsts == [0, 1000, 1500, 2000]
+    assert [len(t["rewards"]) for t in trajectories] == [1000, 500, 500, 500]
+    assert [bool(t["terminals"][-1]) for t in trajectories] == [False, True, True, False]
+    assert sum(int(t["terminals"].sum()) for t in trajectories) == 2  # a time-out is not a terminal
+    line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("dataset hopper-medium-v2:")][-1]
+    assert "no 'timeouts' in the file" in line and "every 1000 steps, the environment's time limit" in line
+
+    # a longer stretch without a terminal times out every 1000 steps, counted from the step after a terminal
+    terminals = np.zeros(3200, bool)
+    terminals[99] = True
+    ends = np.flatnonzero(datasets.time_limit_timeouts(terminals, 1000))
+    np.testing.assert_array_equal(ends, [1099, 2099, 3099])
 
 
 def test_d4rl_inconsistent_lengths(tmp_path):
@@ -521,8 +551,21 @@ def test_a_file_with_no_episode_end_is_an_error(tmp_path):
 
 
 def test_a_directory_as_dataset_path_says_it_is_a_directory(tmp_path):
-    with pytest.raises(DatasetError, match=r"is a directory; --dataset-path takes a D4RL HDF5 file"):
+    with pytest.raises(DatasetError) as error:
         load_trajectories("hopper-medium-v2", dataset_path=str(tmp_path))
+    assert str(error.value) == f"--dataset-path {tmp_path} is a directory, not a dataset file (a D4RL HDF5 file)"
+
+
+def test_q_grpo_dt_says_a_directory_given_as_dataset_path_is_a_directory(tmp_path):
+    """q_grpo_dt.py checks --dataset-path itself, before its pretraining; it called a directory missing. (The other
+    scripts that take --dataset-path, pretrain_dt, odt_td3 and iql, read it through load_trajectories, above.)"""
+    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "q_grpo_dt.py")
+    out = subprocess.run([sys.executable, script, "--env-id", "hopper-medium-v2", "--dataset-path", str(tmp_path),
+                          "--run-dir", str(tmp_path / "run"), "--no-cuda"], capture_output=True, text=True)  # fmt: skip
+    assert out.returncode != 0
+    assert (
+        out.stderr.strip() == f"error: --dataset-path {tmp_path} is a directory, not a dataset file (a D4RL HDF5 file)"
+    )
 
 
 def test_minari_episodes_are_validated_too():

@@ -530,3 +530,48 @@ def test_progress_counts_runs_and_estimates_the_time_left():
     assert counts == (1, 2, 1)
     # left: 2 waiting x 200 s + running ones 200 s (just seen) + 50 s, over 2 slots = 325 s
     assert "1/6 done, 2 running, 1 failed, 2 waiting" in line and "ETA 5m25s" in line
+
+
+def test_report_with_no_runs_says_so_writes_nothing_and_exits_non_zero(tmp_path, capsys):
+    """A report of run directories that hold no evaluation used to be a table of "-" and exit 0."""
+    from repro import cli
+
+    runs_dir, out = str(tmp_path / "runs"), str(tmp_path / "out")
+    doc = tmp_path / "doc.md"
+    doc.write_text("<!-- repro:results:summary -->\nold rows\n<!-- /repro -->\n")
+    argv = ["report", "results", "--scale", "paper", "--datasets", "hopper-random-v2", "--runs-dir", runs_dir,
+            "--out", out, "--embed", str(doc)]  # fmt: skip
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    root = os.path.join(os.path.abspath(runs_dir), "paper")
+    assert err.count("\n") == 1 and err.startswith(f"error: no runs found under {root}: none of the ")
+    assert not os.path.exists(out) and doc.read_text() == "<!-- repro:results:summary -->\nold rows\n<!-- /repro -->\n"
+
+    plan = build_plan("results", "paper", ["hopper-random-v2"], None, None, runs_dir, check_tree=False)
+    fake_run(plan.runs[0], [1.0, 2.0, 3.0])  # one run with evaluations is enough for a report
+    assert cli.main(argv) == 0 and os.path.isfile(os.path.join(out, "results.md")) and "old rows" not in doc.read_text()
+
+
+def test_dry_run_warns_once_for_each_data_file_that_does_not_exist(tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    from repro import cli
+
+    cpu = registry.SCALES["cpu"]
+    missing = str(tmp_path / "no_such.hdf5")
+    scale = dataclasses.replace(cpu, datasets={**cpu.datasets, "hopper-medium-v2": ("--dataset-path", missing)})
+    monkeypatch.setitem(registry.SCALES, "cpu", scale)
+    argv = ["run", "results", "--scale", "cpu", "--dry-run", "--datasets", "hopper-medium-v2", "hopper-random-v2",
+            "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
+    plan = build_plan("results", "cpu", ["hopper-medium-v2"], runs_dir=str(tmp_path / "runs"))
+    readers = [r.key for r in plan.runs if "--dataset-path" in r.argv]
+    assert len(readers) > 1  # several runs read the file: still one line
+
+    assert cli.main(argv) == 0
+    captured = capsys.readouterr()
+    assert captured.err.splitlines() == [f"[repro] warning: data file {missing} does not exist: {len(readers)} run(s) "
+                                         f"read it with --dataset-path, e.g. {readers[0]}"]  # fmt: skip
+    assert "(dry run: nothing started)" in captured.out and not os.path.exists(tmp_path / "runs")
+
+    open(missing, "wb").close()  # there now: no warning
+    assert cli.main(argv) == 0 and capsys.readouterr().err == ""
