@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import tyro
 
-from common.checkpoint import check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
 from common.model import (
@@ -55,7 +55,14 @@ from common.model import (
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
 )
-from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
+from common.runs import (
+    UserError,
+    apply_learning_rate,
+    check_args,
+    check_checkpoint_file,
+    prepare_run_dir,
+    write_config,
+)
 from common.state import BatchEnv
 from common.video import record_episode
 
@@ -95,6 +102,15 @@ FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds mem
 # dominate (or overflow) the clipped gradient norm to a constant -e^20 |A| with no gradient, the same
 # treatment dual-clip PPO (Ye et al. 2020) gives such terms at a far smaller bound.
 LOG_RATIO_BOUND = 20.0
+# Divergence guard (docs/grpo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
+# Measured, iteration means of tiny runs and of README's CPU configuration (128 x 3 DT, 6 iterations): KL
+# <= 1e-5 and entropy >= -0.3 nats at the preset learning rates; at learning rate 1e3: KL 1.6e12 to 2.5e16
+# and entropy -1.8e6 to -4.3e8 from the 2nd iteration on. The bounds sit orders of magnitude from both.
+MAX_KL_PER_DIM = 100.0
+"""KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
+MIN_ENTROPY_PER_DIM = -20.0
+"""entropy estimate, nats per action dimension (20x below rho = -dim(A)): at log sigma's floor -5 it needs
+every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
 
 
 @dataclass
@@ -239,8 +255,12 @@ def validate_args(args: Args) -> None:
         unit_half_open=("gamma",),
         group=("group_size",),
     )  # fmt: skip
+    n_sub = args.n_traj_sample * args.n_reset_points * args.group_size  # the sub-trajectory environments
+    if args.num_workers > n_sub:
+        raise UserError(f"--num-workers {args.num_workers} is more than the {n_sub} environments it splits "
+                        "(--n-traj-sample x --n-reset-points x --group-size)")  # fmt: skip
     if args.pretrained_path is not None:
-        check_checkpoint_file(args.pretrained_path)
+        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
 
 
 # ALGO LOGIC: the pieces of Algorithm 1, as plain functions
@@ -642,6 +662,13 @@ def evaluate(model, env_id, n_episodes, target_return, context, state_mean, stat
     return rec["return"], rec["env_steps"]
 
 
+def divergence_bounds(stats: dict, target_entropy: float) -> dict:
+    """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: no update ran)."""
+    act_dim = -target_entropy
+    return {"train/kl": (stats.get("train/kl"), None, MAX_KL_PER_DIM * act_dim),
+            "train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * act_dim, None)}  # fmt: skip
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     try:
@@ -688,8 +715,7 @@ if __name__ == "__main__":
     ref_model = copy.deepcopy(model).requires_grad_(False)  # pi_ref, refreshed every ref_update_every updates
     target_entropy = -float(spec.act_dim)  # rho = -dim(A)
     print("resolved config:", json.dumps(asdict(args)))
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
-        json.dump(asdict(args), f, indent=1)
+    write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
 
     replay: list[dict] = []  # FIFO of full trajectories
@@ -750,6 +776,7 @@ if __name__ == "__main__":
     if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
         returns, _ = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
                               state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
+        check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
         score = float(spec.normalized_score(returns).mean())
         print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
         log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
@@ -857,6 +884,7 @@ if __name__ == "__main__":
         stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items()})
         times["updates"] = time.time() - t0
         check_finite(f"iteration {iteration}", policy=model)
+        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # finite garbage
 
         # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
         t0 = time.time()

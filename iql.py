@@ -46,11 +46,18 @@ import torch
 import torch.nn as nn
 import tyro
 
-from common.checkpoint import check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
 from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, returns_to_go, sample_trajectory_indices
 from common.envs import DatasetError, get_spec
 from common.model import ContextWindow, build_optimizer, tanh_gaussian_entropy, tanh_gaussian_log_prob
-from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
+from common.runs import (
+    UserError,
+    apply_learning_rate,
+    check_args,
+    check_checkpoint_file,
+    prepare_run_dir,
+    write_config,
+)
 from common.state import BatchEnv
 from common.video import record_episode
 
@@ -95,6 +102,12 @@ PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
 EXP_ADV_MAX = 100.0  # Yan et al. (and Kostrikov et al.): exp(beta * advantage) is clamped at 100
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
+# Divergence guard (docs/iql.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
+# Measured, iteration means of tiny runs: entropy >= -0.4 nats; at learning rate 1e3: entropy -4.7e7 to -1.5e8
+# from the 1st iteration on. The critic at learning rate 1e3 overflows to inf (the finite check stops it).
+MIN_ENTROPY_PER_DIM = -20.0
+"""entropy estimate, nats per action dimension (20x below ODT's target -dim(A)): at log sigma's floor -5 it needs
+every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
 
 
 @dataclass
@@ -548,8 +561,13 @@ def validate_args(args: Args) -> None:
     )  # fmt: skip
     if not 0 <= args.dropout < 1:
         raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
-    if args.pretrained_path is not None:
-        check_checkpoint_file(args.pretrained_path)
+    if args.pretrained_path is not None:  # the checkpoint decides these: one set otherwise is an error, not ignored
+        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("context", "rtg_scale"))
+
+
+def divergence_bounds(stats: dict, target_entropy: float) -> dict:
+    """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: not logged)."""
+    return {"train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * -target_entropy, None)}
 
 
 if __name__ == "__main__":
@@ -598,8 +616,7 @@ if __name__ == "__main__":
         args.critic_pretrain_steps = pretrained_updates
     model.set_dropout(args.dropout)
     print("resolved config:", json.dumps(asdict(args)))
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
-        json.dump(asdict(args), f, indent=1)
+    write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} ({pretrained_updates} updates ({updates_from}), "
           f"data {pre.get('dataset_source')})")  # fmt: skip
     optimizer = build_optimizer(model, args.learning_rate, args.weight_decay)  # LAMB; Adam on biases and LayerNorm
@@ -760,6 +777,7 @@ if __name__ == "__main__":
         t0 = time.time()
         flat = flatten_replay(replay, state_mean, state_std, args.env_id)
         stats = train_steps(flat, args.updates_per_iter, actor=True)
+        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # before any save
         times["updates"] = time.time() - t0
 
         # TRY NOT TO MODIFY: evaluation, logging and checkpoints

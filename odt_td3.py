@@ -49,7 +49,7 @@ import torch
 import torch.nn as nn
 import tyro
 
-from common.checkpoint import check_finite, load_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
 from common.datasets import load_trajectories, returns_to_go, sample_trajectory_indices, state_mean_std
 from common.envs import DatasetError, get_spec
 from common.model import (
@@ -60,7 +60,14 @@ from common.model import (
     tanh_gaussian_entropy,
     tanh_gaussian_log_prob,
 )
-from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
+from common.runs import (
+    UserError,
+    apply_learning_rate,
+    check_args,
+    check_checkpoint_file,
+    prepare_run_dir,
+    write_config,
+)
 from common.state import BatchEnv
 from common.video import record_episode
 
@@ -110,6 +117,17 @@ DEFAULT_RTG_SCALE = 1e-3
 HAMMER_REWARD_DIVISOR, PEN_DOOR_REWARD_DIVISOR, ANTMAZE_REWARD_SHIFT = 1000.0, 100.0, 1.0
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
+# Divergence guard (docs/odt_td3.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
+# Measured, iteration means of tiny ODT runs: entropy >= -0.4 nats; at learning rate 1e3: entropy -1.1e7 to
+# -1.1e8 from the 1st iteration on. ODT+TD3's actor is deterministic (tanh-bounded actions, no entropy logged)
+# and its critic at learning rate 1e3 overflows to inf within 3 steps (the finite check stops it).
+MIN_ENTROPY_PER_DIM = -20.0
+"""entropy estimate, nats per action dimension (20x below ODT's target -dim(A)): at log sigma's floor -5 it needs
+every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
+# With --pretrained-path the checkpoint decides the model's shape and RTG scale: these fields are filled from it
+# (and recorded so), and a flag setting one of them to another value is an error naming both values, not ignored:
+# a run that silently used another model than the one asked for would be reported as that one.
+FROM_CHECKPOINT = ("hidden_size", "n_layer", "n_head", "context", "rtg_scale")
 
 
 @dataclass
@@ -265,11 +283,12 @@ def validate_args(args: Args) -> None:
         non_negative=("pretrain_updates", "min_env_steps", "weight_decay", "alpha", "pretrain_alpha",
                       "exploration_noise", "policy_noise", "noise_clip", "critic_weight_decay"),
         unit_half_open=("gamma", "tau"),
+        multiple_of=(("hidden_size", "n_head"),),
     )  # fmt: skip
     if not 0 <= args.dropout < 1:
         raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
-    if args.pretrained_path is not None:
-        check_checkpoint_file(args.pretrained_path)
+    if args.pretrained_path is not None:  # the checkpoint decides these: one set otherwise is an error, not ignored
+        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=FROM_CHECKPOINT)
 
 
 # ALGO LOGIC: the pieces of ODT / ODT+TD3, as plain functions
@@ -624,13 +643,18 @@ def evaluate(model, env_id, n_episodes, target_rtg, context, state_mean, state_s
     return returns, np.array([len(t["rewards"]) for t in trajs])
 
 
+def divergence_bounds(stats: dict, target_entropy: float) -> dict:
+    """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: not logged)."""
+    return {"train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * -target_entropy, None)}
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     try:
         args = resolve(args)
         validate_args(args)
         # with --pretrained-path, rtg_scale and the contexts come from the checkpoint (filled later)
-        from_checkpoint = ("rtg_scale", "context", "eval_context") if args.pretrained_path is not None else ()
+        from_checkpoint = (*FROM_CHECKPOINT, "eval_context") if args.pretrained_path is not None else ()
         prepare_run_dir(args, runtime=("dataset_source", *from_checkpoint))  # refuses to lose a run
         spec = get_spec(args.env_id)
         if args.pretrained_path is not None and args.mode != "odt":
@@ -675,6 +699,7 @@ if __name__ == "__main__":
         args.rtg_scale = float(pre["rtg_scale"])
         args.context = int(model.cfg.max_length)
         args.eval_context = min(args.eval_context, args.context)
+        args.hidden_size, args.n_layer, args.n_head = model.cfg.hidden_size, model.cfg.n_layer, model.cfg.n_head
         model.set_dropout(args.dropout)
     else:
         state_mean, state_std = state_mean_std(offline)  # fixed for the rest of the run (ODT)
@@ -684,8 +709,7 @@ if __name__ == "__main__":
                        activation=args.activation)  # fmt: skip
         model = DecisionTransformer(cfg).to(device)
     print("resolved config:", json.dumps(asdict(args)))
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
-        json.dump(asdict(args), f, indent=1)
+    write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     optimizer = build_optimizer(model, args.learning_rate, args.weight_decay)  # LAMB; Adam on biases and LayerNorm
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))
     temperature_optimizer = torch.optim.Adam([model.log_temperature], lr=args.temperature_lr)
@@ -848,6 +872,7 @@ if __name__ == "__main__":
         t0 = time.time()
         flat = flatten_replay(replay, state_mean, state_std)
         stats = train_steps(flat, args.actor_steps, args.alpha)
+        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # before any save
         times["updates"] = time.time() - t0
 
         # TRY NOT TO MODIFY: evaluation, logging and checkpoints

@@ -37,7 +37,7 @@ import torch
 import torch.nn as nn
 import tyro
 
-from common.checkpoint import check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
 from common.model import (
@@ -48,7 +48,14 @@ from common.model import (
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
 )
-from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
+from common.runs import (
+    UserError,
+    apply_learning_rate,
+    check_args,
+    check_checkpoint_file,
+    prepare_run_dir,
+    write_config,
+)
 from common.state import BatchEnv
 from common.video import record_episode
 
@@ -89,6 +96,17 @@ FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds mem
 # inside [-20, 20] the clipped objective is unchanged, and beyond it only A < 0 with w > e^20 changes,
 # from an overflowing term that would swamp the clipped gradient norm to a constant with no gradient.
 LOG_RATIO_BOUND = 20.0
+# Divergence guard (docs/ppo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
+# Measured, iteration means of tiny runs and of the preset with a 128 x 3 DT (6 iterations): KL to the
+# reference <= 1.2e-5, entropy >= 0.4 nats, ratio mean 1.00 +- 0.01; at learning rate 1e3: KL 3.3e11 to 2.4e20,
+# entropy -5.4e5 to -1e9, ratio mean 0.38 to 1.2e8 from the 1st iteration on.
+MAX_KL_PER_DIM = 100.0
+"""KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
+MIN_ENTROPY_PER_DIM = -20.0
+"""entropy estimate, nats per action dimension (20x below rho = -dim(A)): at log sigma's floor -5 it needs
+every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
+RATIO_MEAN_BOUNDS = (1e-2, 1e2)
+"""mean token ratio pi / pi_old over the updates' batches: 1 in expectation under pi_old for any pi"""
 
 
 @dataclass
@@ -218,7 +236,7 @@ def validate_args(args: Args) -> None:
         unit_closed=("gae_lambda",),
     )  # fmt: skip
     if args.pretrained_path is not None:
-        check_checkpoint_file(args.pretrained_path)
+        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
 
 
 # ALGO LOGIC: the pieces of Algorithm 2, as plain functions
@@ -531,6 +549,14 @@ def evaluate(model, env_id, n_episodes, target_return, context, state_mean, stat
     return np.array([t["return"] for t in trajs])
 
 
+def divergence_bounds(stats: dict, target_entropy: float) -> dict:
+    """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: no update ran)."""
+    act_dim = -target_entropy
+    return {"train/kl_ref": (stats.get("train/kl_ref"), None, MAX_KL_PER_DIM * act_dim),
+            "train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * act_dim, None),
+            "train/ratio_mean": (stats.get("train/ratio_mean"), *RATIO_MEAN_BOUNDS)}  # fmt: skip
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     try:
@@ -583,8 +609,7 @@ if __name__ == "__main__":
         return value_net(s).double().cpu().numpy()
 
     print("resolved config:", json.dumps(asdict(args)))
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved preset, next to the metrics
-        json.dump(asdict(args), f, indent=1)
+    write_config(args)  # the resolved preset, next to the metrics, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
 
     replay: list[dict] = []  # FIFO of full trajectories
@@ -641,6 +666,7 @@ if __name__ == "__main__":
     if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
         returns = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
                            state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
+        check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
         score = float(spec.normalized_score(returns).mean())
         print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
         log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
@@ -694,6 +720,7 @@ if __name__ == "__main__":
         stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v})
         times["updates"] = time.time() - t0
         check_finite(f"iteration {iteration}", policy=model, value_net=value_net)
+        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # finite garbage
 
         # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
         t0 = time.time()

@@ -42,7 +42,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from common.checkpoint import check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
 from common.datasets import check_dataset_file, download_d4rl, load_trajectories, returns_to_go
 from common.envs import DatasetError, get_spec
 from common.model import (
@@ -56,7 +56,14 @@ from common.model import (
     tanh_gaussian_mean_action,
     tanh_gaussian_sample,
 )
-from common.runs import UserError, apply_learning_rate, check_args, check_checkpoint_file, prepare_run_dir
+from common.runs import (
+    UserError,
+    apply_learning_rate,
+    check_args,
+    check_checkpoint_file,
+    prepare_run_dir,
+    write_config,
+)
 from common.state import BatchEnv
 from common.video import record_episode
 
@@ -106,6 +113,17 @@ CRITIC_PRETRAIN_STEPS = {"hopper": 10_000, "walker2d": 20_000, "ant": 10_000, "d
 CRITIC_REPLAY_SIZE = {"mujoco": 1000, "adroit": 5000, "antmaze": 2000}
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
+# Divergence guard (docs/q_grpo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
+# Measured, iteration means of tiny runs: KL <= 3.5e-7, entropy >= 0.19 nats, ratio mean 1.00; at learning rate
+# 1e3: KL 2.9e11 to 1.9e20, entropy -8e5 to -7.6e8, ratio mean 0.5 then 0 from the 1st iteration on. A critic at
+# learning rate 1e3 overflows to inf within 5 steps (the finite check stops it), so no bound on it.
+MAX_KL_PER_DIM = 100.0
+"""KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
+MIN_ENTROPY_PER_DIM = -20.0
+"""entropy estimate, nats per action dimension (20x below rho = -dim(A)): at log sigma's floor -5 it needs
+every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
+RATIO_MEAN_BOUNDS = (1e-2, 1e2)
+"""mean ratio pi / pi_old over the updates' batches: 1 in expectation under pi_old for any pi"""
 FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds memory)
 
 
@@ -266,7 +284,7 @@ def validate_args(args: Args) -> None:
         group=("group_size",),
     )  # fmt: skip
     if args.pretrained_path is not None:
-        check_checkpoint_file(args.pretrained_path)
+        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
 
 
 # ALGO LOGIC: the TD3 critic (ODT+TD3's conventions, REFERENCE.md section 2)
@@ -724,6 +742,14 @@ def grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
             "surrogate": surrogate.item()}  # fmt: skip
 
 
+def divergence_bounds(stats: dict, target_entropy: float) -> dict:
+    """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: no update ran)."""
+    act_dim = -target_entropy
+    return {"train/kl": (stats.get("train/kl"), None, MAX_KL_PER_DIM * act_dim),
+            "train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * act_dim, None),
+            "train/ratio_mean": (stats.get("train/ratio_mean"), *RATIO_MEAN_BOUNDS)}  # fmt: skip
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     try:
@@ -775,8 +801,7 @@ if __name__ == "__main__":
     critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=args.critic_weight_decay)
     target_entropy = -float(spec.act_dim)  # rho = -dim(A)
     print("resolved config:", json.dumps(asdict(args)))
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
-        json.dump(asdict(args), f, indent=1)
+    write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
     print(f"offline data for the critic: {offline_source}")
 
@@ -851,6 +876,7 @@ if __name__ == "__main__":
 
     if start_iter == 0:  # the pretrained policy's score, the critic pretrained on the offline data
         returns = evaluate()
+        check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
         score = float(spec.normalized_score(returns).mean())
         print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
         # ALGO LOGIC: the critic learns the pretrained DT's Q on the offline data first (decision, section 5)
@@ -959,6 +985,7 @@ if __name__ == "__main__":
         stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v})
         times["updates"] = time.time() - t0
         check_finite(f"iteration {iteration}", policy=model, critic=critic)
+        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # finite garbage
 
         # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
         t0 = time.time()

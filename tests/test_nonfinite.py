@@ -1,12 +1,15 @@
-"""No NaN or inf ever reaches a checkpoint or passes silently (issue 9, section 2).
+"""No NaN or inf ever reaches a checkpoint or passes silently, and a diverged run stops as a NaN one does.
 
-Unit tests of ``common.checkpoint.check_finite`` / ``save_checkpoint`` / ``load_checkpoint``, and the issue's
-end-to-end cases: a dataset with NaN rewards, ``ppo_dt.py --learning-rate 1e3``, and ``grpo_dt.py
---reset-sampling uniform`` with a diverging learning rate after good checkpoints were written.
+Unit tests of ``common.checkpoint.check_finite`` / ``check_diverged`` / ``save_checkpoint`` / ``load_checkpoint``
+and of each finetuning script's divergence bounds, and end to end: a dataset with NaN rewards; one update's NaN
+gradient in ``ppo_dt.py`` and in ``grpo_dt.py --reset-sampling uniform`` after good checkpoints were written
+(injected in the subprocess, so the NaN happens on every CPU); ``--learning-rate 1e3`` runs, which diverge to
+NaN on some CPUs and to finite garbage on others, stopped either way; healthy runs at the presets never stopped.
 """
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -15,13 +18,43 @@ import numpy as np
 import pytest
 import torch
 
-from common.checkpoint import NonFiniteError, check_finite, load_checkpoint, save_checkpoint
+import grpo_dt
+import iql
+import odt_td3
+import ppo_dt
+import q_grpo_dt
+from common.checkpoint import (
+    DivergedError,
+    NonFiniteError,
+    check_diverged,
+    check_finite,
+    load_checkpoint,
+    save_checkpoint,
+)
 from common.model import DecisionTransformer, DTConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# A learning rate at which LAMB blows a 2-layer DT up within a few updates (measured: grad norm inf at the
-# 3rd-4th policy update; a 1-layer DT of width 16 stays finite, its LayerNorms bound it).
+# A learning rate at which LAMB blows a 2-layer DT up within a few updates. Where it lands depends on the CPU's
+# floating-point path: grad norm inf at the 3rd-4th policy update on one machine, finite garbage (GRPO-DT: KL
+# 1.6e12, entropy -1.8e6; PPO-DT: ratio 6e7) on an AMD EPYC. The NaN tests below inject their NaN instead.
 DIVERGING_LR = "1e3"
+# Runs a script as __main__ (argv: N, script, flags) with the gradients of the N-th clip_grad_norm_ call set to
+# NaN before the clip: one update's gradient is NaN on every CPU, and the scripts carry no test hook.
+NAN_GRADIENT_RUNNER = """
+import runpy, sys, torch
+clip, calls, nan_at = torch.nn.utils.clip_grad_norm_, [0], int(sys.argv[1])
+def nan_gradient_at_call_n(parameters, *args, **kwargs):
+    parameters = list(parameters)
+    calls[0] += 1
+    if calls[0] == nan_at:
+        for p in parameters:
+            if p.grad is not None:
+                p.grad.fill_(float("nan"))
+    return clip(parameters, *args, **kwargs)
+torch.nn.utils.clip_grad_norm_ = nan_gradient_at_call_n
+sys.argv = sys.argv[2:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
 
 
 def tiny_model(n_layer=2, hidden=32):
@@ -128,35 +161,195 @@ def test_dataset_with_nan_rewards_exits_non_zero_and_saves_nothing(tmp_path):
     assert not run_dir.exists()  # validated before anything trains or is written
 
 
-def test_ppo_with_a_diverging_learning_rate_stops_with_one_line_and_no_nan_checkpoint(tmp_path):
+def nan_gradient_run(script, nan_at_clip, args, tmp_path):
+    """``run`` with the gradients of the ``nan_at_clip``-th ``clip_grad_norm_`` call set to NaN (one update)."""
+    env = dict(os.environ, PUREDT_CACHE_DIR=str(tmp_path / "cache"), D4RL_DATASET_DIR=str(tmp_path / "d4rl"),
+               MINARI_DATASETS_PATH=str(tmp_path / "minari"), OMP_NUM_THREADS="1")  # fmt: skip
+    return subprocess.run([sys.executable, "-c", NAN_GRADIENT_RUNNER, str(nan_at_clip), os.path.join(ROOT, script),
+                           *args], capture_output=True, text=True, cwd=ROOT, env=env)  # fmt: skip
+
+
+def metrics(run_dir) -> list[dict]:
+    with open(run_dir / "metrics.jsonl") as f:
+        return [json.loads(line) for line in f]
+
+
+def assert_logged_finite(rows):
+    assert all(np.isfinite(v) for row in rows for v in row.values() if isinstance(v, float))
+
+
+PPO_TINY = ["--env-id", "hopper-random-v2", "--eval-episodes", "2", "--k-ppo", "2", "--n-batch", "4", "--c-train", "5",
+            "--n-updates", "2", "--value-hidden", "16", "--save-every", "1", "--no-cuda"]  # fmt: skip
+GRPO_TINY = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4",
+             "--l-traj", "3", "--l-eval", "10", "--n-batch", "8", "--n-updates", "1", "--eval-episodes", "2",
+             "--delta-r", "0.0", "--save-every", "1", "--reset-sampling", "uniform", "--no-cuda"]  # fmt: skip
+
+
+def test_ppo_with_a_nan_gradient_stops_before_the_step_with_one_line_and_keeps_the_last_checkpoint(tmp_path):
     pre = save_tiny(tmp_path / "pre.pt", tiny_model())
     run_dir = tmp_path / "ppo"
-    out = run("ppo_dt.py", ["--env-id", "hopper-random-v2", "--pretrained-path", pre, "--iterations", "4",
-                            "--eval-episodes", "2", "--run-dir", str(run_dir), "--k-ppo", "2", "--n-batch", "4",
-                            "--c-train", "5", "--n-updates", "2", "--value-hidden", "16", "--learning-rate",
-                            DIVERGING_LR, "--no-cuda"], tmp_path)  # fmt: skip
+    # 2 clip calls per update (policy, then value): the 5th is the policy's at update 3, iteration 2's first
+    out = nan_gradient_run("ppo_dt.py", 5, [*PPO_TINY, "--pretrained-path", pre, "--iterations", "4",
+                                            "--run-dir", str(run_dir)], tmp_path)  # fmt: skip
     line = one_error_line(out)
-    assert line.startswith("error: non-finite ") and " at iteration " in line
-    ckpt = run_dir / "checkpoint.pt"
-    assert not ckpt.exists() or all_finite(torch.load(ckpt, weights_only=False)["model_state"])
-    with open(run_dir / "metrics.jsonl") as f:  # nothing non-finite was logged either
-        assert all(np.isfinite(v) for row in map(json.loads, f) for v in row.values() if isinstance(v, float))
+    # caught by the check before the optimizer step (the weights never hold NaN), not by a later one
+    assert re.match(r"error: non-finite (loss|grad_norm) \(nan\) at iteration 2, update 3;", line), line
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["iteration"] == 1
+    for key in ("model_state", "ref_model_state", "value_state"):
+        assert all_finite(ckpt[key]), key
+    rows = metrics(run_dir)
+    assert [r["iteration"] for r in rows] == [0, 1]  # the failed iteration was not logged
+    assert_logged_finite(rows)
+    assert "iter 2/" not in out.stdout
 
 
-def test_grpo_diverging_with_uniform_reset_sampling_leaves_the_last_good_checkpoint(tmp_path):
+def test_grpo_with_a_nan_gradient_and_uniform_reset_sampling_leaves_the_last_good_checkpoint(tmp_path):
     pre = save_tiny(tmp_path / "pre.pt", tiny_model())
     run_dir = tmp_path / "grpo"
-    out = run("grpo_dt.py", ["--env-id", "hopper-random-v2", "--pretrained-path", pre, "--n-traj-sample", "2",
-                             "--n-reset-points", "2", "--group-size", "4", "--l-traj", "3", "--l-eval", "10",
-                             "--n-batch", "8", "--n-updates", "1", "--eval-episodes", "2", "--delta-r", "0.0",
-                             "--iterations", "8", "--save-every", "1", "--reset-sampling", "uniform",
-                             "--learning-rate", DIVERGING_LR, "--run-dir", str(run_dir), "--no-cuda"],
-              tmp_path)  # fmt: skip
+    # one policy update per iteration, each with one clip call: the 3rd is iteration 3's
+    out = nan_gradient_run("grpo_dt.py", 3, [*GRPO_TINY, "--pretrained-path", pre, "--iterations", "5",
+                                             "--run-dir", str(run_dir)], tmp_path)  # fmt: skip
     line = one_error_line(out)
-    failed_at = int(line.split(" at iteration ")[1].split(",")[0].split(";")[0])
-    assert failed_at >= 2, "a good checkpoint was written before it diverged"  # measured: iteration 3
+    assert re.match(r"error: non-finite (loss|grad_norm) \(nan\) at iteration 3, update 3;", line), line
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["iteration"] == 2  # the previous good one, not replaced
+    for key in ("model_state", "ref_model_state"):
+        assert all_finite(ckpt[key]), key
+    rows = metrics(run_dir)
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    assert_logged_finite(rows)
+    assert "iter 3/" not in out.stdout  # the failed iteration was not reported as done
+
+
+# ---- the divergence guard: finite garbage ends the run as NaN does --------------------------------------------
+
+
+def stopped_at(line: str) -> int:
+    """The iteration a one-line stop names: either check is a correct stop for a learning rate of 1e3."""
+    match = re.match(r"error: (non-finite .*|training diverged) at iteration (\d+)[,:;]", line)
+    assert match, line
+    return int(match.group(2))
+
+
+def test_check_diverged_names_the_quantity_its_value_and_the_bound():
+    check_diverged("iteration 1", kl=(0.5, None, 300.0), entropy=(-3.0, -60.0, None), ratio=(1.0, 1e-2, 1e2),
+                   skipped=(None, 0.0, 1.0))  # fmt: skip
+    check_diverged("iteration 1", kl=(300.0, None, 300.0), entropy=(-60.0, -60.0, None))  # the bounds themselves
+    with pytest.raises(DivergedError, match=r"^error: training diverged at iteration 3: kl 1\.57e\+12 is above its "
+                                            r"bound 300; stopped without saving"):  # fmt: skip
+        check_diverged("iteration 3", kl=(1.57e12, None, 300.0), entropy=(0.2, -60.0, None))
+    with pytest.raises(DivergedError, match=r"entropy -1\.77e\+06 is below its bound -60"):
+        check_diverged("iteration 2", kl=(0.0, None, 300.0), entropy=(-1.77e6, -60.0, None))
+    with pytest.raises(DivergedError, match=r"ratio 6\.06e\+07 is above its bound 100"):
+        check_diverged("iteration 2", ratio=(6.06e7, 1e-2, 1e2))
+    with pytest.raises(DivergedError, match=r"ratio 0\.001 is below its bound 0\.01"):
+        check_diverged("iteration 2", ratio=(1e-3, 1e-2, 1e2))
+    with pytest.raises(DivergedError, match=r"kl nan is not a number"):
+        check_diverged("iteration 2", kl=(float("nan"), None, 300.0))
+    with pytest.raises(DivergedError, match=r"kl inf is above"):
+        check_diverged("iteration 2", kl=(torch.tensor(float("inf")), None, 300.0))
+
+
+def test_diverged_error_is_the_same_one_line_exit_as_a_non_finite_one():
+    error = DivergedError("training diverged at iteration 2: kl 1e+12 is above its bound 300")
+    assert isinstance(error, NonFiniteError) and isinstance(error, SystemExit) and not isinstance(error, Exception)
+    assert error.code == "error: training diverged at iteration 2: kl 1e+12 is above its bound 300"
+
+
+# Iteration rows measured at learning rate 1e3 (this file's tiny runs of each script, on a CPU where they stay
+# finite: an AMD EPYC): each must trip its script's bounds.
+DIVERGED_ROWS = {
+    grpo_dt: [{"train/kl": 1.57e12, "train/entropy": -1.77e6}, {"train/kl": 0.0, "train/entropy": -4.34e8}],
+    ppo_dt: [{"train/kl_ref": 3.3e11, "train/entropy": -5.38e5, "train/ratio_mean": 0.5},
+             {"train/kl_ref": 8.88e15, "train/entropy": -9.1e7, "train/ratio_mean": 6.06e7}],
+    q_grpo_dt: [{"train/kl": 2.89e11, "train/entropy": -7.98e5, "train/ratio_mean": 0.5}],
+    odt_td3: [{"train/entropy": -1.1e7}],
+    iql: [{"train/entropy": -4.67e7}],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("script", [grpo_dt, ppo_dt, q_grpo_dt, odt_td3, iql], ids=lambda m: m.__name__)
+def test_each_scripts_bound_alone_stops_a_diverged_row_and_passes_a_healthy_one(script):
+    target_entropy = -3.0  # hopper
+    healthy = {"train/kl": 1e-5, "train/kl_ref": 1e-5, "train/entropy": 0.2, "train/ratio_mean": 1.0}
+    bounds = script.divergence_bounds(healthy, target_entropy)
+    assert bounds, script.__name__
+    check_diverged("a healthy row", **bounds)
+    check_diverged("no update ran", **script.divergence_bounds({}, target_entropy))
+    for name, (value, low, high) in bounds.items():  # one bound at a time, the others healthy
+        for bad in ([low - abs(low) * 1e-3 - 1e-9] if low is not None else []) + (
+            [high + abs(high) * 1e-3 + 1e-9] if high is not None else []
+        ):
+            row = dict(healthy, **{name: bad})
+            with pytest.raises(DivergedError, match=f"{name} .* its bound"):
+                check_diverged("iteration 2", **script.divergence_bounds(row, target_entropy))
+    for row in DIVERGED_ROWS.get(script, []):
+        with pytest.raises(DivergedError):
+            check_diverged("iteration 2", **script.divergence_bounds(row, target_entropy))
+
+
+def test_grpo_diverging_learning_rate_stops_with_one_line_and_leaves_the_last_good_checkpoint(tmp_path):
+    pre = save_tiny(tmp_path / "pre.pt", tiny_model())
+    run_dir = tmp_path / "grpo"
+    out = run("grpo_dt.py", [*GRPO_TINY, "--pretrained-path", pre, "--iterations", "8", "--learning-rate",
+                             DIVERGING_LR, "--run-dir", str(run_dir)], tmp_path)  # fmt: skip
+    failed_at = stopped_at(one_error_line(out))
+    assert failed_at >= 2, "a good checkpoint was written before it diverged"  # measured: iteration 2 or 3
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert ckpt["iteration"] == failed_at - 1  # the previous good one, not replaced
     for key in ("model_state", "ref_model_state"):
         assert all_finite(ckpt[key]), key
-    assert f"iter {failed_at}/" not in out.stdout  # the failed iteration was not reported as done
+    rows = metrics(run_dir)
+    assert [r["iteration"] for r in rows] == list(range(failed_at))
+    assert_logged_finite(rows)
+    for row in rows[1:]:  # what was logged and saved passes the guard
+        check_diverged("a logged row", **grpo_dt.divergence_bounds(row, -3.0))
+    assert f"iter {failed_at}/" not in out.stdout
+
+
+def test_ppo_resumed_at_a_diverging_learning_rate_stops_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
+    pre = save_tiny(tmp_path / "pre.pt", tiny_model())
+    run_dir = tmp_path / "ppo"
+    out = run("ppo_dt.py", [*PPO_TINY, "--pretrained-path", pre, "--iterations", "2", "--run-dir", str(run_dir)],
+              tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    good = (run_dir / "checkpoint.pt").read_bytes()
+    out = run("ppo_dt.py", [*PPO_TINY, "--pretrained-path", pre, "--iterations", "6", "--run-dir", str(run_dir),
+                            "--resume", "--learning-rate", DIVERGING_LR], tmp_path)  # fmt: skip
+    assert stopped_at(one_error_line(out)) == 3  # measured: entropy -5e5 after its first update at this rate
+    assert (run_dir / "checkpoint.pt").read_bytes() == good  # iteration 2's, untouched
+    rows = metrics(run_dir)
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    assert_logged_finite(rows)
+    assert "iter 3/" not in out.stdout
+
+
+# A healthy run at the presets (sizes shrunk: fewer, shorter sub-trajectories, smaller batches) never trips it.
+# Its logged KL, entropy and ratio must also stay well inside the bounds, not just inside them.
+MARGIN = 10.0  # KL at most bound / 10, entropy at least bound / 10 (twice rho), ratio mean within [0.1, 10]
+
+
+def well_inside(value, low, high) -> bool:
+    return (low is None or value >= (low * MARGIN if low > 0 else low / MARGIN)) and (
+        high is None or value <= high / MARGIN
+    )
+
+
+@pytest.mark.parametrize("script, flags", [
+    (grpo_dt, ["--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4", "--l-eval", "20",
+               "--n-batch", "16", "--sub-buffer-size", "64", "--eval-episodes", "1", "--iterations", "4"]),
+    (ppo_dt, ["--k-ppo", "2", "--n-batch", "8", "--n-updates", "4", "--value-hidden", "32", "--eval-episodes", "1",
+              "--iterations", "4"]),
+], ids=["grpo_dt", "ppo_dt"])  # fmt: skip
+def test_a_healthy_run_at_the_presets_never_trips_the_divergence_guard(tmp_path, script, flags):
+    pre = save_tiny(tmp_path / "pre.pt", tiny_model())
+    run_dir = tmp_path / "run"
+    out = run(f"{script.__name__}.py", ["--env-id", "hopper-random-v2", "--pretrained-path", pre, *flags,
+                                        "--run-dir", str(run_dir), "--no-cuda"], tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = metrics(run_dir)[1:]
+    assert len(rows) == 4 and all("train/entropy" in r for r in rows)
+    for row in rows:
+        for name, (value, low, high) in script.divergence_bounds(row, -3.0).items():
+            assert well_inside(value, low, high), (row["iteration"], name, value, low, high)
