@@ -43,6 +43,7 @@ import itertools
 import multiprocessing as mp
 import traceback
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -230,27 +231,155 @@ def snapshot_from_array(row: np.ndarray) -> Snapshot:
     return Snapshot(*parts, elapsed_steps=int(row[0]))
 
 
+# --- One batched step for Hopper, Walker2d and Ant --------------------------------------------
+# gymnasium steps one environment at a time in Python: Hopper-v5.step with its is_healthy,
+# state_vector, _get_obs and the TimeLimit wrapper cost about as much as the physics itself (a
+# profile of GRPO-DT's sub-trajectories: 29% each). For these three families ``_EnvGroup`` steps
+# the physics of all alive environments on their own MjData (on threads where asked: mj_step
+# releases the GIL), then computes observation, reward, terminated and truncated for the whole
+# batch with numpy, repeating gymnasium 1.4.0's arithmetic operation by operation, so that every
+# row is bitwise what the environment's own ``step`` returns (tests/test_batch_step.py compares
+# them step by step). Adroit and AntMaze keep gymnasium's per-environment step.
+
+_QVEL_CLIP = 10
+"""Hopper-v5 / Walker2d-v5 ``_get_obs``: ``np.clip(qvel, -10, 10)``."""
+
+
+@dataclass(frozen=True)
+class _LocomotionStep:
+    """The constants of one environment's gymnasium step, read from the instance (so its kwargs count)."""
+
+    family: str
+    frame_skip: int
+    dt: float
+    forward_reward_weight: float
+    ctrl_cost_weight: float
+    healthy_reward: float
+    terminate_when_unhealthy: bool
+    healthy_z_range: tuple[float, float]
+    skipped_qpos: int
+    """Leading qpos entries left out of the observation (the x or xy position)."""
+    healthy_angle_range: tuple[float, float] | None = None
+    """Hopper, Walker2d."""
+    healthy_state_range: tuple[float, float] | None = None
+    """Hopper: bounds on qpos[2:] and qvel."""
+    contact_cost_weight: float = 0.0
+    """Ant."""
+    contact_force_range: tuple[float, float] = (0.0, 0.0)
+    """Ant: clip of ``data.cfrc_ext`` before its squared sum."""
+    main_body: int = -1
+    """Ant: the body whose ``data.xpos`` gives the forward velocity."""
+
+    @staticmethod
+    def of(family: str, u) -> _LocomotionStep | None:
+        """The step of unwrapped env ``u``, or None where it has no batched form here."""
+        if family not in ("hopper", "walker2d", "ant"):
+            return None
+        common = dict(
+            family=family,
+            frame_skip=u.frame_skip,
+            dt=u.dt,
+            forward_reward_weight=u._forward_reward_weight,
+            ctrl_cost_weight=u._ctrl_cost_weight,
+            healthy_reward=u._healthy_reward,
+            terminate_when_unhealthy=u._terminate_when_unhealthy,
+            healthy_z_range=u._healthy_z_range,
+        )
+        exclude = u._exclude_current_positions_from_observation
+        if family == "ant":
+            if u._include_cfrc_ext_in_observation:  # make_env leaves the contact forces out (D4RL's 27)
+                return None
+            return _LocomotionStep(
+                **common,
+                skipped_qpos=2 * exclude,
+                contact_cost_weight=u._contact_cost_weight,
+                contact_force_range=u._contact_force_range,
+                main_body=u.model.body(u._main_body).id,
+            )
+        return _LocomotionStep(
+            **common,
+            skipped_qpos=1 * exclude,
+            healthy_angle_range=u._healthy_angle_range,
+            healthy_state_range=u._healthy_state_range if family == "hopper" else None,
+        )
+
+
+def _locomotion_outputs(
+    rule: _LocomotionStep,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    x_before: np.ndarray,
+    x_after: np.ndarray,
+    actions: np.ndarray,
+    cfrc_ext: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """gymnasium's step after the physics for n envs at once: obs [n, obs_dim], reward [n], terminated [n].
+
+    qpos [n, nq], qvel [n, nv] after the step; x_before / x_after [n]: the forward position the
+    step differentiates (qpos[0]; Ant: the main body's xpos x); actions [n, act_dim] as given to
+    the step; cfrc_ext [n, nbody, 6] (Ant). Each line repeats the gymnasium line named beside
+    it, elementwise or as a per-row sum, so every row is bitwise the single environment's value.
+    """
+    x_velocity = (x_after - x_before) / rule.dt  # step: (x_position_after - x_position_before) / self.dt
+    if rule.family == "ant":
+        obs = np.concatenate((qpos[:, rule.skipped_qpos :], qvel), axis=1)  # _get_obs
+        state = np.concatenate((qpos, qvel), axis=1)  # is_healthy: state_vector()
+        min_z, max_z = rule.healthy_z_range
+        healthy = np.isfinite(state).all(axis=1) & (min_z <= state[:, 2]) & (state[:, 2] <= max_z)
+        forward_reward = x_velocity * rule.forward_reward_weight  # _get_rew
+    else:
+        obs = np.concatenate((qpos[:, rule.skipped_qpos :], np.clip(qvel, -_QVEL_CLIP, _QVEL_CLIP)), axis=1)
+        z, angle = qpos[:, 1], qpos[:, 2]  # is_healthy
+        (min_z, max_z), (min_angle, max_angle) = rule.healthy_z_range, rule.healthy_angle_range
+        healthy = (min_z < z) & (z < max_z) & (min_angle < angle) & (angle < max_angle)
+        if rule.healthy_state_range is not None:  # Hopper: all of state_vector()[2:] in range
+            min_state, max_state = rule.healthy_state_range
+            state = np.concatenate((qpos, qvel), axis=1)[:, 2:]
+            healthy &= np.all((min_state < state) & (state < max_state), axis=1)
+        forward_reward = rule.forward_reward_weight * x_velocity
+    rewards = forward_reward + healthy * rule.healthy_reward  # healthy_reward: is_healthy * _healthy_reward
+    costs = rule.ctrl_cost_weight * np.sum(np.square(actions), axis=1)  # control_cost
+    if rule.family == "ant":  # costs = ctrl_cost + contact_cost
+        min_value, max_value = rule.contact_force_range
+        contact_forces = np.clip(cfrc_ext, min_value, max_value)  # contact_forces
+        costs = costs + rule.contact_cost_weight * np.sum(np.square(contact_forces), axis=(1, 2))  # contact_cost
+    reward = rewards - costs
+    terminated = ~healthy & rule.terminate_when_unhealthy
+    return obs, reward, terminated
+
+
 class _EnvGroup:
     """Environments of one process; the same code runs in-process and inside each worker."""
 
-    def __init__(self, name: str, n: int):
+    def __init__(self, name: str, n: int, num_threads: int = 1):
         self.envs = [make_env(name) for _ in range(n)]
         self.access = [_access(e) for e in self.envs]
         spec = get_spec(name)
         self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
         self.last_obs = np.zeros((n, self.obs_dim))
         """The observation each env last returned (also after it finished); goes into its snapshot."""
+        self.rule = _LocomotionStep.of(spec.family, self.envs[0].unwrapped) if n else None
+        """Hopper, Walker2d, Ant: the batched step's constants; None: gymnasium's own step per env."""
+        self.models = [a.mj_model for a in self.access]
+        self.datas = [a.mj_data for a in self.access]
+        self.elapsed = np.zeros(n, dtype=np.int64)
+        """The batched step's TimeLimit counters (written into the wrappers when a snapshot is taken)."""
+        self.max_episode_steps = self.access[0].time_limit._max_episode_steps if n else 0
+        self.num_threads = num_threads
+        self._pool = ThreadPoolExecutor(num_threads - 1) if num_threads > 1 and self.rule is not None else None
 
     def reset(self, seeds: Sequence[int | None]) -> np.ndarray:
         for i, (env, seed) in enumerate(zip(self.envs, seeds)):
             self.last_obs[i] = env.reset(seed=seed)[0]
             self.access[i]._restored = None
+            self.elapsed[i] = self.access[i].time_limit._elapsed_steps
         return self.last_obs.copy()
 
     def restore(self, indices: np.ndarray, snaps: Sequence[Snapshot]) -> np.ndarray:
         obs = np.zeros((len(indices), self.obs_dim))
         for k, (i, snap) in enumerate(zip(indices, snaps)):
             obs[k] = self.last_obs[i] = self.access[i].restore(snap)
+            self.elapsed[i] = snap.elapsed_steps
         return obs
 
     def step(self, actions: np.ndarray, alive: np.ndarray):
@@ -259,26 +388,86 @@ class _EnvGroup:
         reward = np.zeros(n)
         terminated = np.zeros(n, dtype=bool)
         truncated = np.zeros(n, dtype=bool)
-        # A Python loop: gymnasium has no batched MuJoCo step, and the rewards / terminations are
-        # each env's own Python code, which a batched mj_step (mujoco.rollout) would have to copy.
-        for i in np.flatnonzero(alive):
+        ids = np.flatnonzero(alive)
+        if self.rule is not None:
+            if ids.size:
+                obs[ids], reward[ids], terminated[ids], truncated[ids] = self._batched_step(ids, actions[ids])
+                self.last_obs[ids] = obs[ids]
+            return obs, reward, terminated, truncated
+        # Adroit, AntMaze: gymnasium's own step, one env at a time.
+        for i in ids:
             obs[i], reward[i], terminated[i], truncated[i], _ = self.envs[i].step(actions[i])
         self.last_obs[alive] = obs[alive]
         return obs, reward, terminated, truncated
 
+    def _batched_step(self, ids: np.ndarray, actions: np.ndarray):
+        """gymnasium's ``TimeLimit(Hopper/Walker2d/Ant).step`` for envs ``ids`` with actions [len(ids), act_dim]."""
+        rule = self.rule
+        datas = [self.datas[i] for i in ids]
+        x_before = self._forward_position(datas)
+        self._physics(ids, actions)
+        x_after = self._forward_position(datas)
+        qpos = np.stack([d.qpos for d in datas])
+        qvel = np.stack([d.qvel for d in datas])
+        cfrc_ext = np.stack([d.cfrc_ext for d in datas]) if rule.family == "ant" else None
+        obs, reward, terminated = _locomotion_outputs(rule, qpos, qvel, x_before, x_after, actions, cfrc_ext)
+        self.elapsed[ids] += 1
+        truncated = self.elapsed[ids] >= self.max_episode_steps  # TimeLimit.step
+        return obs, reward, terminated, truncated
+
+    def _forward_position(self, datas: list) -> np.ndarray:
+        """What the step differentiates for the forward reward: qpos[0]; Ant: the main body's xpos x.
+
+        Ant's xpos is the one MuJoCo left in the data (a substep behind qpos after a step), as in
+        gymnasium's ``data.body(main_body).xpos[:2]``; of that xy only x enters the reward."""
+        if self.rule.family == "ant":
+            body = self.rule.main_body
+            return np.array([d.xpos[body, 0] for d in datas])
+        return np.array([d.qpos[0] for d in datas])
+
+    def _physics(self, ids: np.ndarray, actions: np.ndarray):
+        """MujocoEnv.do_simulation for envs ``ids``: ctrl = action, frame_skip mj_steps, on the threads.
+
+        gymnasium then calls mj_rnePostConstraint, which fills cacc, cfrc_int and cfrc_ext; of these
+        only Ant's contact cost reads cfrc_ext, and no mj_step reads any, so it runs for Ant only."""
+        rne = self.rule.family == "ant"
+        nstep = self.rule.frame_skip
+
+        def run(lo: int, hi: int):
+            for k in range(lo, hi):
+                model, data = self.models[ids[k]], self.datas[ids[k]]
+                data.ctrl[:] = actions[k]
+                mujoco.mj_step(model, data, nstep=nstep)
+                if rne:
+                    mujoco.mj_rnePostConstraint(model, data)
+
+        if self._pool is None:
+            run(0, len(ids))
+            return
+        bounds = np.linspace(0, len(ids), self.num_threads + 1).round().astype(int)
+        futures = [self._pool.submit(run, lo, hi) for lo, hi in itertools.pairwise(bounds[1:])]
+        run(bounds[0], bounds[1])  # this thread takes the first slice
+        for f in futures:
+            f.result()
+
     def snapshots(self, indices: np.ndarray) -> list[Snapshot]:
+        if self.rule is not None:  # the batched step counts in self.elapsed, not in the wrappers
+            for i in indices:
+                self.access[i].time_limit._elapsed_steps = int(self.elapsed[i])
         return [self.access[i].get(obs=self.last_obs[i]) for i in indices]
 
     def close(self):
+        if self._pool is not None:
+            self._pool.shutdown()
         for env in self.envs:
             env.close()
 
 
-def _worker(conn, name: str, n: int):
+def _worker(conn, name: str, n: int, num_threads: int = 1):
     """Worker process: owns an ``_EnvGroup`` and runs the parent's (method, args) requests."""
     group = None
     try:
-        group = _EnvGroup(name, n)
+        group = _EnvGroup(name, n, num_threads)
         conn.send((True, None))
         while True:
             method, args = conn.recv()
@@ -310,13 +499,15 @@ class BatchEnv:
     results are identical. Actions are cast to float64 first, the same in both modes.
     """
 
-    def __init__(self, name: str, n: int, num_workers: int = 0):
+    def __init__(self, name: str, n: int, num_workers: int = 0, num_threads: int = 1):
         spec = get_spec(name)
         self.name, self.n, self.obs_dim, self.act_dim = name, n, spec.obs_dim, spec.act_dim
         self.alive = np.zeros(n, dtype=bool)
         self.num_workers = num_workers
+        self.num_threads = num_threads
+        assert num_threads >= 1, f"num_threads={num_threads} must be at least 1"
         if num_workers == 0:
-            self._group = _EnvGroup(name, n)
+            self._group = _EnvGroup(name, n, num_threads)
             return
         assert 0 < num_workers <= n, f"num_workers={num_workers} must be in 1..n={n}"
         bounds = np.linspace(0, n, num_workers + 1).round().astype(int)
@@ -325,7 +516,7 @@ class BatchEnv:
         self._conns, self._procs = [], []
         for s in self._slices:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, name, s.stop - s.start), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, name, s.stop - s.start, num_threads), daemon=True)
             proc.start()
             child.close()
             self._conns.append(parent)
