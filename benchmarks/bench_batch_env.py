@@ -3,7 +3,8 @@
 For N environments of one dataset and T steps, every mode below steps the same envs with the same
 actions (a cheap controller, no policy network, so the figures are the environment's cost alone):
 
-  gym        BatchEnv with gymnasium's per-environment ``env.step`` (the path before the batched step);
+  gym        BatchEnv with gymnasium's per-environment ``env.step`` (the path before the batched step;
+             Adroit and AntMaze still take it), on 1 and on 2 threads;
   batched    BatchEnv's batched step (physics per env, obs / reward / flags for the batch in numpy),
              with 1 and with 2 physics threads;
   workers    the batched step inside 2 worker processes (``num_workers=2``), 1 thread each;
@@ -171,8 +172,11 @@ def main(args: Args):
             snaps = start_snapshots(args.env_id, regime, n, args)
             gym_envs = BatchEnv(args.env_id, n)
             gym_envs._group.rule = None  # gymnasium's per-environment step: the path before the batched one
+            gym_threads = BatchEnv(args.env_id, n, num_threads=2)
+            gym_threads._group.rule = None
             modes = {
                 "gym": gym_envs,
+                "gym, 2 threads": gym_threads,
                 "batched, 1 thread": BatchEnv(args.env_id, n, num_threads=1),
                 "batched, 2 threads": BatchEnv(args.env_id, n, num_threads=2),
                 "batched, 2 workers": BatchEnv(args.env_id, n, num_workers=2),

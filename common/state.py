@@ -366,7 +366,7 @@ class _EnvGroup:
         """The batched step's TimeLimit counters (written into the wrappers when a snapshot is taken)."""
         self.max_episode_steps = self.access[0].time_limit._max_episode_steps if n else 0
         self.num_threads = num_threads
-        self._pool = ThreadPoolExecutor(num_threads - 1) if num_threads > 1 and self.rule is not None else None
+        self._pool = ThreadPoolExecutor(num_threads - 1) if num_threads > 1 else None
 
     def reset(self, seeds: Sequence[int | None]) -> np.ndarray:
         for i, (env, seed) in enumerate(zip(self.envs, seeds)):
@@ -394,11 +394,28 @@ class _EnvGroup:
                 obs[ids], reward[ids], terminated[ids], truncated[ids] = self._batched_step(ids, actions[ids])
                 self.last_obs[ids] = obs[ids]
             return obs, reward, terminated, truncated
-        # Adroit, AntMaze: gymnasium's own step, one env at a time.
-        for i in ids:
-            obs[i], reward[i], terminated[i], truncated[i], _ = self.envs[i].step(actions[i])
+
+        # Adroit, AntMaze: gymnasium's own step, one env at a time (on the threads: the physics overlaps).
+        def run(lo: int, hi: int):
+            for i in ids[lo:hi]:
+                obs[i], reward[i], terminated[i], truncated[i], _ = self.envs[i].step(actions[i])
+
+        self._on_threads(run, len(ids))
         self.last_obs[alive] = obs[alive]
         return obs, reward, terminated, truncated
+
+    def _on_threads(self, run, count: int):
+        """``run(lo, hi)`` over contiguous slices of range(count), one per thread, this thread taking the first.
+
+        Each env is stepped by one thread, alone and in order, so the results do not depend on the threads."""
+        if self._pool is None:
+            run(0, count)
+            return
+        bounds = np.linspace(0, count, self.num_threads + 1).round().astype(int)
+        futures = [self._pool.submit(run, lo, hi) for lo, hi in itertools.pairwise(bounds[1:])]
+        run(bounds[0], bounds[1])
+        for f in futures:
+            f.result()
 
     def _batched_step(self, ids: np.ndarray, actions: np.ndarray):
         """gymnasium's ``TimeLimit(Hopper/Walker2d/Ant).step`` for envs ``ids`` with actions [len(ids), act_dim]."""
@@ -441,14 +458,7 @@ class _EnvGroup:
                 if rne:
                     mujoco.mj_rnePostConstraint(model, data)
 
-        if self._pool is None:
-            run(0, len(ids))
-            return
-        bounds = np.linspace(0, len(ids), self.num_threads + 1).round().astype(int)
-        futures = [self._pool.submit(run, lo, hi) for lo, hi in itertools.pairwise(bounds[1:])]
-        run(bounds[0], bounds[1])  # this thread takes the first slice
-        for f in futures:
-            f.result()
+        self._on_threads(run, len(ids))
 
     def snapshots(self, indices: np.ndarray) -> list[Snapshot]:
         if self.rule is not None:  # the batched step counts in self.elapsed, not in the wrappers
@@ -497,6 +507,12 @@ class BatchEnv:
     worker process ("spawn": safe next to torch; the main script then needs the usual
     ``if __name__ == "__main__":`` guard). Both modes run the same ``_EnvGroup`` code, so their
     results are identical. Actions are cast to float64 first, the same in both modes.
+
+    Hopper, Walker2d and Ant take one batched step (their physics per env, then observation,
+    reward and flags for the whole batch in numpy, bitwise gymnasium's); Adroit and AntMaze take
+    gymnasium's ``env.step`` per env. ``num_threads > 1`` steps the envs' physics on that many
+    threads of this process (in each worker, with workers): MuJoCo releases the GIL in mj_step,
+    and each env is stepped by one thread, alone and in order, so results do not depend on it.
     """
 
     def __init__(self, name: str, n: int, num_workers: int = 0, num_threads: int = 1):

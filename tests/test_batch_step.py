@@ -178,9 +178,9 @@ def test_batch_step_equals_gymnasium(family, source):
         assert stats["terminated"] > 0 and stats["restored"] > 0, "falls, then restores into ended rows"
 
 
-@pytest.mark.parametrize("family", ["hopper", "ant"])
+@pytest.mark.parametrize("family", ["hopper", "ant", "door"])
 def test_batch_step_threads_equal_gymnasium(family):
-    """Two physics threads: each env is still stepped alone, in order, so nothing changes."""
+    """Two threads (batched physics; Door: gymnasium's steps): each env is still stepped alone, in order."""
     stats = run_and_compare(family, "uniform", num_threads=2, seed=1)
     assert stats["ended"] > 0
 
