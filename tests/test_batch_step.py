@@ -178,9 +178,9 @@ def test_batch_step_equals_gymnasium(family, source):
         assert stats["terminated"] > 0 and stats["restored"] > 0, "falls, then restores into ended rows"
 
 
-@pytest.mark.parametrize("family", ["hopper", "ant", "door"])
+@pytest.mark.parametrize("family", ["hopper", "ant", "door", "antmaze"])
 def test_batch_step_threads_equal_gymnasium(family):
-    """Two threads (batched physics; Door: gymnasium's steps): each env is still stepped alone, in order."""
+    """Two threads (batched physics; Door, AntMaze: gymnasium's steps): each env is still stepped alone, in order."""
     stats = run_and_compare(family, "uniform", num_threads=2, seed=1)
     assert stats["ended"] > 0
 
@@ -200,8 +200,9 @@ UNHEALTHY_CASES = [  # (family, MjData field, index, value, gymnasium terminates
 
 
 @pytest.mark.parametrize("family,field_,index,value,expect", UNHEALTHY_CASES)
-def test_batch_step_health_bounds(family, field_, index, value, expect):
+def test_batch_step_health_bounds(family, field_, index, value, expect, tmp_path, monkeypatch):
     """Each of gymnasium's healthy checks, from states on either side of its bound, batched as gymnasium."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its instability warning to ./MUJOCO_LOG.TXT
     name = NAMES[family]
     env = make_env(name)
     env.reset(seed=0)
