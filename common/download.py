@@ -135,8 +135,12 @@ def download_file(url: str, path: str, validate: Callable[[str], object], label:
     Every failure is a one-line DatasetError; ``path`` is only ever absent or complete and valid."""
     label = label or os.path.basename(path)
     part = path + ".part"
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(part, "ab") as out:  # creates the part, or keeps what an earlier attempt wrote
+    try:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        out = open(part, "ab")  # creates the part, or keeps what an earlier attempt wrote
+    except OSError as error:  # a cache folder under a file, or one this user cannot write
+        raise DatasetError(f"cannot write {part}: {error.strerror} (D4RL_DATASET_DIR moves D4RL's cache)") from None
+    with out:
         # Two processes appending to one part would corrupt it. A POSIX record lock (lockf), not flock: HDF5 takes
         # a flock of its own when validate opens the part, and the two kinds do not conflict. The lock ends with the
         # process (kill -9 included), or when validate's reader closes the file, just before the move into place.
@@ -206,7 +210,7 @@ def _receive(response, out, url: str, part: str, have: int, label: str) -> tuple
             done += len(chunk)
             progress.update(done)
     except (OSError, http.client.HTTPException) as error:  # reset, timeout: what was written stays in the part
-        out.flush()
+        progress.update(done, last=True)  # ends a terminal's line before the error's
         raise DatasetError(
             f"download of {url} interrupted after {done:,} bytes ({error}); {part} keeps them: run "
             "again with --download to fetch the rest"

@@ -218,6 +218,14 @@ def test_a_file_the_loader_rejects_is_removed(server, tmp_path):
     assert cache_files(tmp_path) == []
 
 
+def test_a_cache_folder_that_cannot_be_written_is_one_line_before_any_request(server, tmp_path, monkeypatch):
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "a-file" / "d4rl"))
+    with pytest.raises(DatasetError, match=r"^cannot write .*hopper_medium-v2\.hdf5\.part: Not a directory"):
+        download_d4rl(NAME)
+    assert server.requests == []
+
+
 def test_grpo_dt_download_fetches_the_data_its_pretraining_reads(server, tmp_path):
     """The user's command, `python grpo_dt.py --env-id hopper-medium-v2 --download`, at tiny settings: the data is
     fetched before the pretraining, which finds it in D4RL's cache."""
