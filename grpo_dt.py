@@ -103,9 +103,10 @@ FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds mem
 # treatment dual-clip PPO (Ye et al. 2020) gives such terms at a far smaller bound.
 LOG_RATIO_BOUND = 20.0
 # Divergence guard (docs/grpo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
-# Measured, iteration means of tiny runs and of README's CPU configuration (128 x 3 DT, 6 iterations): KL
-# <= 1e-5 and entropy >= -0.3 nats at the preset learning rates; at learning rate 1e3: KL 1.6e12 to 2.5e16
-# and entropy -1.8e6 to -4.3e8 from the 2nd iteration on. The bounds sit orders of magnitude from both.
+# Measured, iteration means on hopper (dim(A) 3): README's CPU configuration (128 x 3 DT, 6 iterations) KL
+# <= 4.4e-5, entropy 2.04 to 2.05; its documented 30-iteration runs entropy >= -0.27; tiny runs KL <= 6e-6,
+# entropy >= 0.22. At learning rate 1e3 (tiny run, AMD EPYC): KL 1.6e12 to 2.5e16 (0 right after a reference
+# refresh), entropy -1.8e6 to -4.3e8 from the 2nd iteration on. The bounds (300, -60) sit far from both.
 MAX_KL_PER_DIM = 100.0
 """KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
 MIN_ENTROPY_PER_DIM = -20.0

@@ -103,11 +103,14 @@ EXP_ADV_MAX = 100.0  # Yan et al. (and Kostrikov et al.): exp(beta * advantage) 
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
 # Divergence guard (docs/iql.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
-# Measured, iteration means of tiny runs: entropy >= -0.4 nats; at learning rate 1e3: entropy -4.7e7 to -1.5e8
-# from the 1st iteration on. The critic at learning rate 1e3 overflows to inf (the finite check stops it).
+# Measured, iteration means of tiny hopper runs: entropy >= 0.2 nats, |Q1|, |V| <= 0.23 (bound 2.6e3); at learning
+# rate 1e3: entropy -4.7e7 to -1.5e8 from the 1st iteration on; at critic learning rate 1e3: Q1 1.1e17, V 1e17
+# after 4 critic pretraining steps.
 MIN_ENTROPY_PER_DIM = -20.0
 """entropy estimate, nats per action dimension (20x below ODT's target -dim(A)): at log sigma's floor -5 it needs
 every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
+Q_BOUND_FACTOR = 10.0
+"""|Q1| and |V| at most this many times max(|r|, 1) / (1 - gamma), a bound on any discounted return of the data"""
 
 
 @dataclass
@@ -565,9 +568,12 @@ def validate_args(args: Args) -> None:
         check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("context", "rtg_scale"))
 
 
-def divergence_bounds(stats: dict, target_entropy: float) -> dict:
+def divergence_bounds(stats: dict, target_entropy: float, critic_rewards: np.ndarray, gamma: float) -> dict:
     """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: not logged)."""
-    return {"train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * -target_entropy, None)}
+    q_bound = Q_BOUND_FACTOR * max(float(np.abs(critic_rewards).max(initial=0.0)), 1.0) / (1.0 - gamma)
+    return {"train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * -target_entropy, None),
+            "train/q1": (stats.get("train/q1"), -q_bound, q_bound),
+            "train/v": (stats.get("train/v"), -q_bound, q_bound)}  # fmt: skip
 
 
 if __name__ == "__main__":
@@ -748,6 +754,8 @@ if __name__ == "__main__":
             done += chunk
             print(f"critic pretrain {done}/{args.critic_pretrain_steps}  " + "  ".join(
                 f"{k[6:]} {v:.4f}" for k, v in pstats.items()) + f"  ({time.time() - t0:.0f}s)")  # fmt: skip
+        check_diverged("critic pretraining", **divergence_bounds(pstats, target_entropy, flat["critic_rewards"],
+                                                                 args.gamma))  # before row 0 and save(0)  # fmt: skip
         del flat
         log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
              "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
@@ -777,7 +785,8 @@ if __name__ == "__main__":
         t0 = time.time()
         flat = flatten_replay(replay, state_mean, state_std, args.env_id)
         stats = train_steps(flat, args.updates_per_iter, actor=True)
-        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # before any save
+        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy, flat["critic_rewards"],
+                                                                      args.gamma))  # before any save  # fmt: skip
         times["updates"] = time.time() - t0
 
         # TRY NOT TO MODIFY: evaluation, logging and checkpoints

@@ -97,9 +97,11 @@ FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds mem
 # from an overflowing term that would swamp the clipped gradient norm to a constant with no gradient.
 LOG_RATIO_BOUND = 20.0
 # Divergence guard (docs/ppo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
-# Measured, iteration means of tiny runs and of the preset with a 128 x 3 DT (6 iterations): KL to the
-# reference <= 1.2e-5, entropy >= 0.4 nats, ratio mean 1.00 +- 0.01; at learning rate 1e3: KL 3.3e11 to 2.4e20,
-# entropy -5.4e5 to -1e9, ratio mean 0.38 to 1.2e8 from the 1st iteration on.
+# Measured, iteration means on hopper (dim(A) 3): its preset with a 128 x 3 DT (6 iterations) KL to the reference
+# <= 4.2e-5, entropy 2.03 to 2.04, ratio mean 1.00 to 1.01; the documented 60-iteration run entropy >= -0.4; tiny
+# runs KL <= 1.2e-5, entropy >= 0.4. At learning rate 1e3 (tiny run, AMD EPYC): KL 3.3e11 to 2.4e20, entropy
+# -5.4e5 to -1e9, ratio mean 0.38 to 1.2e8 from the 1st iteration on. The bounds (300, -60, [0.01, 100]) sit far
+# from both.
 MAX_KL_PER_DIM = 100.0
 """KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
 MIN_ENTROPY_PER_DIM = -20.0

@@ -265,28 +265,35 @@ DIVERGED_ROWS = {
              {"train/kl_ref": 8.88e15, "train/entropy": -9.1e7, "train/ratio_mean": 6.06e7}],
     q_grpo_dt: [{"train/kl": 2.89e11, "train/entropy": -7.98e5, "train/ratio_mean": 0.5}],
     odt_td3: [{"train/entropy": -1.1e7}],
-    iql: [{"train/entropy": -4.67e7}],
+    iql: [{"train/entropy": -4.67e7}, {"train/q1": 1.13e17, "train/v": 1.04e17}],  # the second: --critic-lr 1e3
 }  # fmt: skip
+
+
+def bounds_of(script, row: dict) -> dict:
+    """The script's bounds on a hopper row (dim(A) 3; IQL: rewards up to 3, gamma 0.99, so |Q| <= 3000)."""
+    if script is iql:
+        return script.divergence_bounds(row, -3.0, np.array([-1.0, 3.0]), 0.99)
+    return script.divergence_bounds(row, -3.0)
 
 
 @pytest.mark.parametrize("script", [grpo_dt, ppo_dt, q_grpo_dt, odt_td3, iql], ids=lambda m: m.__name__)
 def test_each_scripts_bound_alone_stops_a_diverged_row_and_passes_a_healthy_one(script):
-    target_entropy = -3.0  # hopper
-    healthy = {"train/kl": 1e-5, "train/kl_ref": 1e-5, "train/entropy": 0.2, "train/ratio_mean": 1.0}
-    bounds = script.divergence_bounds(healthy, target_entropy)
-    assert bounds, script.__name__
+    healthy = {"train/kl": 1e-5, "train/kl_ref": 1e-5, "train/entropy": 0.2, "train/ratio_mean": 1.0,
+               "train/q1": 0.2, "train/v": -0.1}  # fmt: skip
+    bounds = bounds_of(script, healthy)
+    assert all(value is not None for value, _, _ in bounds.values()), bounds  # each bound reads a logged key
     check_diverged("a healthy row", **bounds)
-    check_diverged("no update ran", **script.divergence_bounds({}, target_entropy))
+    check_diverged("no update ran", **bounds_of(script, {}))
     for name, (value, low, high) in bounds.items():  # one bound at a time, the others healthy
         for bad in ([low - abs(low) * 1e-3 - 1e-9] if low is not None else []) + (
             [high + abs(high) * 1e-3 + 1e-9] if high is not None else []
         ):
             row = dict(healthy, **{name: bad})
             with pytest.raises(DivergedError, match=f"{name} .* its bound"):
-                check_diverged("iteration 2", **script.divergence_bounds(row, target_entropy))
-    for row in DIVERGED_ROWS.get(script, []):
+                check_diverged("iteration 2", **bounds_of(script, row))
+    for row in DIVERGED_ROWS[script]:
         with pytest.raises(DivergedError):
-            check_diverged("iteration 2", **script.divergence_bounds(row, target_entropy))
+            check_diverged("iteration 2", **bounds_of(script, row))
 
 
 def test_grpo_diverging_learning_rate_stops_with_one_line_and_leaves_the_last_good_checkpoint(tmp_path):
