@@ -113,7 +113,11 @@ def cmd_run(args: RunArgs) -> int:
         for run in runs:
             state, why = run_state(run)
             print(run.display() + ("" if state == "new" else f"  # {state} {why}".rstrip()))
-        print(f"[repro] {len(runs)} runs (dry run: nothing started)")
+        for run in plan.runs:  # the rest of the plan too: a run that waits for a script or flag is still planned
+            if run.key in plan.skipped:
+                print(run.display() + f"  # waits: {plan.skipped[run.key]}")
+        waiting = f", {len(plan.skipped)} more wait for the tree" if plan.skipped else ""
+        print(f"[repro] {len(runs)} runs{waiting} (dry run: nothing started)")
         return 0
     opts = LaunchOptions(
         args.launcher, args.max_parallel, args.cpus_per_run, args.gpus_per_run, args.slurm_partition,

@@ -221,13 +221,14 @@ def build_plan(
 
     runs: dict[str, Run] = {}
     skipped: dict[str, str] = {}
+    pretrain_seed = sc.pretrain_seed  # None: each seed's runs start from the pretraining of that seed
 
     def add(method: str, dataset: str, seed: int) -> str:
         key = f"{dataset}__{method}-{scale}__{seed}"
         if key in runs:
             return key
         m = METHODS[method]
-        after = add(m.pretrained, dataset, seed) if m.pretrained else None
+        after = add(m.pretrained, dataset, seed if pretrain_seed is None else pretrain_seed) if m.pretrained else None
         run_dir = os.path.join(runs_root, key)
         data_flags = sc.datasets.get(dataset, ()) if (sc.datasets and m.script in DATA_SCRIPTS) else ()
         argv = merge_flags(
@@ -255,7 +256,9 @@ def build_plan(
     for _, ds, ms in panels:
         for dataset in ds:
             for method in ms:
-                for seed in range(1, n_seeds + 1):
+                # a scale with one shared pretraining runs the DT itself once, at its pretraining seed
+                shared = pretrain_seed is not None and METHODS[method].script == "pretrain_dt.py"
+                for seed in [pretrain_seed] if shared else range(sc.first_seed, sc.first_seed + n_seeds):
                     add(method, dataset, seed)
     reasons = sorted({r for r in skipped.values() if not r.startswith("starts from")})
     left_out += [f"{sum(1 for r in skipped.values() if reason in r)} runs wait for: {reason}" for reason in reasons]

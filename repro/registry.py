@@ -242,13 +242,18 @@ ARTEFACTS["study-ablation"] = Artefact(
 class Scale:
     description: str
     seeds: int
-    """seeds 1..seeds unless --seeds says otherwise"""
+    """how many finetuning seeds (from first_seed) unless --seeds says otherwise"""
     flags: dict = field(default_factory=dict)
     """script -> flags added to each of its runs (a method's own flags win)"""
     datasets: Optional[dict] = None
     """the datasets this scale can run -> flags that point the data scripts at their data (None: all)"""
     substitutes: dict = field(default_factory=dict)
     """a dataset this scale cannot run -> the one it runs instead"""
+    first_seed: int = 1
+    """finetuning seeds are first_seed .. first_seed + seeds - 1 (a new study's seeds need not repeat an old one's)"""
+    pretrain_seed: Optional[int] = None
+    """the seed of the one pretraining (pretrain_dt.py) per dataset that every run of the scale starts from;
+    None: each finetuning seed starts from the pretraining of its own seed"""
 
 
 # The project's shared data folder (next to the checkout; PUREDT_SHARED_DATA moves it), relative paths
@@ -331,3 +336,139 @@ SCALES: dict[str, Scale] = {
         substitutes={"walker2d-medium-v2": "walker2d-random-v2", "door-human-v1": "hopper-random-v2"},
     ),
 }
+
+
+# ---------------------------------------------------------------------------------------------
+# The study at the paper's per-iteration configuration (scale "cpu-paper"). The first CPU study (scale "cpu")
+# ran GRPO-DT far below the paper's configuration (64 sub-trajectories per iteration instead of 512, L_eval 100
+# instead of 400, 40 iterations) from a DT pretrained for 300 updates and scored each method at its own context,
+# so its ranking measured the scale and the protocol, not the methods. This scale fixes, before any of its runs:
+# one converged pretrained DT per dataset, every method at its published per-iteration configuration, one
+# evaluation protocol for every method, seeds that no earlier run used. A decision changed after seeing its
+# results is a new scale, not an edit of this one.
+#
+# Pretraining (docs/pretrain_dt.md, "Pretraining curve"): the small model (width 128, 3 layers, 1 head; the
+# paper's 512 x 4 makes 0.1 updates/s on this CPU), batch 64, LAMB lr 1e-3 with a warmup fixed at 500 updates
+# (10% of ODT's 5000 hopper updates), for PAPER_PRETRAIN_UPDATES updates: read off the curve measured by
+# benchmarks/pretrain_curve.py, whose checkpoint at k updates is bitwise this pretraining at k updates.
+PAPER_PRETRAIN_UPDATES = "5000"
+PAPER_PRETRAIN_SEED = 100
+PAPER_SEEDS = (101, 102, 103)  # the finetuning seeds; the cpu study used 1-3, its probes 11 (none here)
+# The common evaluation protocol (every method, every iteration, beside its native score): mean action, the
+# scripts' evaluation seeds (finetuning seed + 10000: the same episodes for every method of a seed), context
+# PROTOCOL_CONTEXT and target return PROTOCOL_RTG (raw reward units), chosen from the pretraining curve: context 5
+# and target 3600 are ODT's, ODT+TD3's and IQL's own evaluation (Yan et al.'s --eval_context_length 5 and
+# --eval_rtg 3600), so their native and common scores coincide, and the shared DT at context 5 is close to its
+# best context (the curve), where the hopper preset's c_online 1 loses most of its score.
+PROTOCOL_CONTEXT = "5"
+PROTOCOL_RTG = "3600"
+# Flags the scripts do not have yet (the proposed design: docs/pretrain_dt.md, "What the scripts lack for the
+# common protocol"). A run that needs one waits (listed by the dry run, not started) until it is in the tree.
+PROTOCOL = ("--protocol-context", PROTOCOL_CONTEXT, "--protocol-rtg", PROTOCOL_RTG, "--eval-stochastic")
+for _script in ("grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py", "odt_td3.py", "iql.py"):
+    PENDING[(_script, "--protocol-context")] = "the common evaluation protocol (--protocol-context, --protocol-rtg)"
+    PENDING[(_script, "--protocol-rtg")] = "the common evaluation protocol (--protocol-context, --protocol-rtg)"
+    PENDING[(_script, "--eval-stochastic")] = "the per-iteration score of the sampled policy (--eval-stochastic)"
+for _flag in ("--pretrain-learning-rate", "--pretrain-batch-size", "--pretrain-seed"):
+    PENDING[("odt_td3.py", _flag)] = "ODT+TD3's pretraining recipe apart from its online one (--pretrain-*)"
+SMALL_MODEL = ("--hidden-size", "128", "--n-layer", "3", "--n-head", "1")
+# Where a published per-iteration setting costs too much on 2 CPU cores, the budget is cut in iterations (never
+# in per-iteration work) and the cost measured is stated here: seconds per iteration on this machine under load.
+# GRPO-DT (hopper preset, from a 1500-update DT): 25 s early, 45-50 s once episodes last longer; PPO-DT, Q-guided
+# GRPO-DT, ODT, ODT+TD3, IQL: docs/pretrain_dt.md, "Cost of one iteration".
+PAPER_ITERATIONS = "100"  # GRPO-DT, PPO-DT, Q-guided GRPO-DT (the study needs >= 100 or a flat curve)
+BASELINE_ITERATIONS = "100"  # ODT, ODT+TD3, IQL: 300 updates of 256 at context 20 per iteration (published)
+
+METHODS.update(
+    {
+        # ODT from the shared DT (ODT's own pretraining is this DT's objective): odt_td3.py's odt mode finetunes a
+        # pretrain_dt.py checkpoint; that DT uses SiLU, ODT's GPT-2 ReLU, so the activation follows the checkpoint
+        "odt_shared": Method("odt_td3.py", ("--mode", "odt", "--activation", "silu"), "ODT", "dt"),
+        # Controls. ODT+TD3 with the RL term off: the same updates on the same replay (83% offline steps), so what
+        # ODT+TD3 gains over it is the RL term's, not more supervised training on a DT that was not converged
+        "odt_td3_no_rl": Method("odt_td3.py", ("--mode", "odt_td3", "--alpha", "0"), "ODT+TD3, RL term off"),
+        # GRPO-DT acting at context 5 instead of the preset's 1 (the shared DT scores higher there)
+        "grpo_dt_c5": Method("grpo_dt.py", ("--c-online", "5"), "GRPO-DT, c_online 5", "dt"),
+        # README's own random-data DT (300 updates, lr 1e-3, warmup 30), and GRPO-DT at the paper's configuration
+        # from it: does any of the paper's configuration lift the DT README's main job finetunes?
+        "dt_readme": Method("pretrain_dt.py", ("--num-updates", "300", "--warmup-steps", "30"), "README's DT"),
+        "grpo_dt_readme": Method("grpo_dt.py", (), "GRPO-DT from README's DT", "dt_readme"),
+    }
+)
+PAPER_STUDY_METHODS = ("dt", "iql", "odt_shared", "odt_td3", "ppo_dt", "grpo_dt", "q_grpo_dt")
+PAPER_CONTROLS = ("odt_td3", "odt_td3_no_rl", "grpo_dt", "grpo_dt_c5")
+ARTEFACTS["study-paper"] = Artefact(
+    "Table 1 and Fig. exp_main at the paper's per-iteration configuration, on 2 CPU cores",
+    "curves",
+    "Every method from one converged DT, at its published per-iteration configuration, under one protocol",
+    (
+        Panel("main", "all methods", STUDY_DATASETS, PAPER_STUDY_METHODS),
+        Panel("controls", "ODT+TD3 without its RL term; GRPO-DT at c_online 1 and 5", STUDY_DATASETS, PAPER_CONTROLS),
+        Panel("readme", "GRPO-DT from README's 300-update DT", ("hopper-random-v2",), ("dt_readme", "grpo_dt_readme")),
+    ),  # fmt: skip
+    why="The two Hopper datasets the machine has offline: the generated hopper-random stand-in and the SAC data "
+    "(hopper-medium).",
+    seeds=3,
+    directions=ARTEFACTS["study"].directions,
+)
+ARTEFACTS["study-paper-ablation"] = Artefact(
+    "Figs. hindsightrelabel, ablation (c), (d) and additional (d) at the paper's per-iteration configuration",
+    "curves",
+    "GRPO-DT's design choices on the SAC Hopper data, at the hopper preset (2 seeds)",
+    (
+        Panel("relabel", "with vs without hindsight relabeling", SAC, ("grpo_dt", "grpo_dt_relabel")),
+        Panel("ratio", "sequence vs token ratio", SAC, ("grpo_dt", "grpo_dt_token")),
+        Panel("leval", "L_eval 100 vs 400", SAC, ("grpo_dt_leval100", "grpo_dt")),
+        Panel("reset", "active vs uniform reset points", SAC, ("grpo_dt", "grpo_dt_uniform")),
+    ),
+    # the SAC data only: on the random stand-in every method settled at 2-6 in the cpu study, where an ablation
+    # has nothing to move; the baseline GRPO-DT runs are the study's own (same seeds, same iterations)
+    why="The SAC-collected Hopper data (hopper-medium); GRPO-DT at the hopper preset (L_traj 15, L_eval 400).",
+    seeds=2,
+    directions=(
+        "hindsight relabeling hurts (Fig. hindsightrelabel: unstable, lower)",
+        "token-level ratio hurts (Fig. ablation (c))",
+        "L_eval: larger is better, 400 above 100 (Fig. additional (d))",
+        "uniform reset points learn slower than active ones (Fig. ablation (d))",
+    ),
+)
+# The generated hopper-random stand-in, written once before the study and read by every run (pretraining,
+# ODT+TD3, IQL, Q-guided GRPO-DT's critic) as a file: the scripts generate a stand-in from their own --seed, so
+# finetuning seeds 101-103 would otherwise read three other datasets than the DT's. Written by
+#   python -m common.datasets --env-id hopper-random-v2 --n-steps 20000 --seed 100 --out <this path>
+# (20000 steps: README's main job and the cpu scale; seed 100: the pretraining seed).
+PAPER_RANDOM = os.path.join(SHARED_DATA, "hopper-random-v2_uniform-random_20000steps_seed100.hdf5")
+# the shared DT; its eval flags make the DT row the common protocol's score (it logs context 20 beside it)
+PAPER_DT = (*SMALL_MODEL, "--batch-size", "64", "--learning-rate", "1e-3", "--warmup-steps", "500",
+            "--num-updates", PAPER_PRETRAIN_UPDATES, "--eval-context", PROTOCOL_CONTEXT, "--eval-rtg", PROTOCOL_RTG,
+            "--no-cuda")  # fmt: skip
+# ODT+TD3 pretrains itself (its DT is deterministic and its critic trains during pretraining): the shared DT's
+# length, data, model and recipe (batch 64, lr 1e-3, warmup 500, the pretraining seed), online at Yan et al.'s
+# per-iteration settings (odt_td3.py's presets: 300 actor updates of batch 256 at context 20, one trajectory, eval
+# context 5, lr 1e-4). ODT (odt_shared) finetunes the shared DT instead; the pretraining flags do not apply to it.
+PAPER_ODT_TD3 = ("--iterations", BASELINE_ITERATIONS, *SMALL_MODEL, "--pretrain-updates", PAPER_PRETRAIN_UPDATES,
+                 "--pretrain-batch-size", "64", "--pretrain-learning-rate", "1e-3", "--warmup-steps", "500",
+                 "--pretrain-seed", str(PAPER_PRETRAIN_SEED), *PROTOCOL, "--no-cuda")  # fmt: skip
+SCALES["cpu-paper"] = Scale(
+    "the paper's per-iteration configuration, small model, one converged shared DT, one protocol (2 CPU cores)",
+    seeds=len(PAPER_SEEDS),
+    first_seed=PAPER_SEEDS[0],
+    pretrain_seed=PAPER_PRETRAIN_SEED,
+    flags={
+        "pretrain_dt.py": PAPER_DT,
+        # the hopper presets unchanged: 16 x 4 x 8 = 512 sub-trajectories, L_traj 15, L_eval 400, n_batch 256,
+        # 8 updates, sub-buffer 2048, lr 5e-5, c_online 1 (GRPO-DT); PPO-DT's and Q-guided GRPO-DT's likewise,
+        # the latter with its default critic pretraining (10000 critic updates on hopper)
+        "grpo_dt.py": ("--iterations", PAPER_ITERATIONS, *PROTOCOL, "--no-cuda"),
+        "ppo_dt.py": ("--iterations", PAPER_ITERATIONS, *PROTOCOL, "--no-cuda"),
+        "q_grpo_dt.py": ("--iterations", PAPER_ITERATIONS, *PROTOCOL, "--no-cuda"),
+        "odt_td3.py": PAPER_ODT_TD3,
+        # Yan et al.'s IQL per iteration (300 critic steps, each followed by an actor step, batch 256); its critic
+        # pretrains for as many steps as the DT did (iql.py's default: the checkpoint's update count)
+        "iql.py": ("--iterations", BASELINE_ITERATIONS, *PROTOCOL, "--no-cuda"),
+    },
+    datasets={
+        "hopper-random-v2": ("--dataset-path", PAPER_RANDOM),
+        "hopper-medium-v2": ("--dataset-path", SHARED_HOPPER),
+    },
+)

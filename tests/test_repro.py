@@ -20,7 +20,16 @@ import repro.registry as registry
 from repro.execute import execute_run, read_marker
 from repro.launch import LaunchOptions, launch
 from repro.paper import TABLE1
-from repro.plan import REPO, PlanError, build_plan, load_script, merge_flags, missing_reason
+from repro.plan import (
+    REPO,
+    PlanError,
+    build_plan,
+    load_script,
+    merge_flags,
+    missing_reason,
+    parse_flags,
+    script_fields,
+)
 from repro.report import portable, seed_band, write_report
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
@@ -575,3 +584,104 @@ def test_dry_run_warns_once_for_each_data_file_that_does_not_exist(tmp_path, mon
 
     open(missing, "wb").close()  # there now: no warning
     assert cli.main(argv) == 0 and capsys.readouterr().err == ""
+
+
+# ---------------------------------------------------------------------------------------------
+# The study at the paper's per-iteration configuration (scale cpu-paper)
+def paper_study_runs(artefact, runs_dir):
+    return build_plan(artefact, "cpu-paper", runs_dir=runs_dir, check_tree=False).runs
+
+
+def without_pending(run):
+    """The run's flags less those registered as pending that its script does not have yet (they wait, listed)."""
+    have = script_fields(run.script)
+    flags = parse_flags(run.argv)
+    unknown = [f for f in flags if f not in have and "--" + f.removeprefix("--no-") not in have]
+    assert all((run.script, f) in registry.PENDING for f in unknown), (run.key, unknown)  # a typo is no excuse
+    return merge_flags(*[[f, *v] for f, v in flags.items() if f not in unknown])
+
+
+def test_cpu_paper_dry_run_lists_every_run_of_the_study(tmp_path):
+    runs_dir = str(tmp_path / "runs")
+    counts = {}
+    for artefact in ("study-paper", "study-paper-ablation"):
+        argv = [sys.executable, "-m", "repro", "run", artefact, "--scale", "cpu-paper", "--dry-run"]
+        argv += ["--runs-dir", runs_dir]
+        out = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, check=True).stdout
+        counts[artefact] = [line for line in out.splitlines() if line.startswith("python ")]
+    # main: 2 datasets x (1 shared DT + 6 methods x 3 seeds); controls: 2 new methods x 3 seeds per dataset (ODT+TD3
+    # and GRPO-DT are the main panel's runs); README's DT and GRPO-DT from it (3 seeds) on hopper-random
+    assert len(counts["study-paper"]) == 2 * (1 + 6 * 3) + 2 * 2 * 3 + (1 + 3)
+    # the SAC data's shared DT, GRPO-DT and its 4 ablations, 2 seeds each
+    assert len(counts["study-paper-ablation"]) == 1 + 5 * 2
+    assert len(set(counts["study-paper"])) == len(counts["study-paper"])  # each run once
+    assert not os.path.exists(runs_dir)
+
+
+def test_cpu_paper_seeds_are_new_and_every_method_starts_from_the_one_shared_dt(tmp_path):
+    runs_dir = str(tmp_path / "runs")
+    old = {r.seed for a in ("study", "study-ablation") for r in build_plan(a, "cpu", check_tree=False).runs}
+    assert old == {1, 2, 3}
+    runs = paper_study_runs("study-paper", runs_dir) + paper_study_runs("study-paper-ablation", runs_dir)
+    pretrain = {r.seed for r in runs if r.script == "pretrain_dt.py"}
+    finetune = {r.seed for r in runs if r.script != "pretrain_dt.py"}
+    assert pretrain == {registry.PAPER_PRETRAIN_SEED} and finetune == set(registry.PAPER_SEEDS)
+    assert not (old & (pretrain | finetune)) and not (pretrain & finetune)
+    by_key = {r.key: r for r in runs}
+    for run in runs:
+        if registry.METHODS[run.method].pretrained:
+            dt = by_key[run.after]
+            assert (dt.dataset, dt.seed) == (run.dataset, registry.PAPER_PRETRAIN_SEED)
+            assert run.argv[run.argv.index("--pretrained-path") + 1] == os.path.join(dt.run_dir, "checkpoint.pt")
+        if run.script in registry.DATA_SCRIPTS:  # one data file per dataset, the DT's, whatever the run's seed
+            path = run.argv[run.argv.index("--dataset-path") + 1]
+            assert path == {"hopper-random-v2": registry.PAPER_RANDOM, "hopper-medium-v2": registry.SHARED_HOPPER}[
+                run.dataset]  # fmt: skip
+    odt_td3 = [r for r in runs if r.method in ("odt_td3", "odt_td3_no_rl")]  # pretrains itself: as the DT does
+    dt_args = vars(parsed(next(r for r in runs if r.method == "dt")))
+    for run in odt_td3:
+        flags = parse_flags(run.argv)
+        assert flags["--pretrain-updates"] == [str(dt_args["num_updates"])]
+        assert flags["--pretrain-seed"] == [str(registry.PAPER_PRETRAIN_SEED)]
+        assert flags["--pretrain-batch-size"] == [str(dt_args["batch_size"])]
+        assert float(flags["--pretrain-learning-rate"][0]) == dt_args["learning_rate"]
+
+
+# what each script's runs may set beside the preset: bookkeeping, the budget, and the stated deviations (comments
+# at SCALES["cpu-paper"]); everything else must be what the script's preset resolves to for the dataset
+BOOKKEEPING = {"env_id", "seed", "run_dir", "resume", "pretrained_path", "cuda", "dataset_path", "iterations"}
+PAPER_DEVIATIONS = {
+    "pretrain_dt.py": {"hidden_size", "n_layer", "n_head", "batch_size", "learning_rate", "warmup_steps",
+                       "num_updates", "eval_context", "eval_rtg"},
+    "odt_td3.py": {"hidden_size", "n_layer", "n_head", "pretrain_updates", "warmup_steps"},
+}  # fmt: skip
+
+
+def test_cpu_paper_runs_every_method_at_its_preset(tmp_path):
+    runs = paper_study_runs("study-paper", str(tmp_path)) + paper_study_runs("study-paper-ablation", str(tmp_path))
+    checked = set()
+    for run in runs:
+        module = load_script(run.script)
+        argv = without_pending(run)
+        method_flags = list(registry.METHODS[run.method].flags)
+        own = {f[2:].replace("-", "_") for f in parse_flags(method_flags)}
+        base = [*method_flags, "--env-id", run.dataset, "--seed", str(run.seed), "--run-dir", run.run_dir]
+        if "--pretrained-path" in argv:
+            base += ["--pretrained-path", argv[argv.index("--pretrained-path") + 1]]
+        got = vars(module.resolve(tyro.cli(module.Args, args=argv)))
+        preset = vars(module.resolve(tyro.cli(module.Args, args=base)))
+        diff = {k for k in got if got[k] != preset[k]}
+        assert diff <= BOOKKEEPING | PAPER_DEVIATIONS.get(run.script, set()) | own, (run.key, diff)
+        if run.script != "pretrain_dt.py":
+            assert got["iterations"] >= (100 if run.script in ("grpo_dt.py", "ppo_dt.py") else 1), run.key
+            assert not got["cuda"]
+        checked.add(run.method)
+        if run.method == "grpo_dt" and run.dataset == "hopper-medium-v2":  # the numbers the study is about
+            assert got["n_traj_sample"] * got["n_reset_points"] * got["group_size"] == 512
+            preset = (got["l_traj"], got["l_eval"], got["n_batch"], got["n_updates"], got["c_online"])
+            assert preset == (15, 400, 256, 8, 1)
+            assert (got["learning_rate"], got["sub_buffer_size"]) == (5e-5, 2048)
+        if run.method == "grpo_dt_leval100":
+            assert got["l_eval"] == 100
+    assert checked == {m for a in ("study-paper", "study-paper-ablation") for p in registry.ARTEFACTS[a].panels
+                       for m in p.methods}  # fmt: skip
