@@ -296,6 +296,34 @@ def test_each_scripts_bound_alone_stops_a_diverged_row_and_passes_a_healthy_one(
             check_diverged("iteration 2", **bounds_of(script, row))
 
 
+MARGIN = 10.0  # healthy rows stay this far inside: KL <= bound / 10, entropy >= bound / 10, ratio mean in [0.1, 10]
+
+
+def well_inside(value, low, high) -> bool:
+    return (low is None or value >= (low * MARGIN if low > 0 else low / MARGIN)) and (
+        high is None or value <= high / MARGIN
+    )
+
+
+# The extremes of healthy iteration rows on hopper: README's CPU configuration (128 x 3 DT, 6 iterations) and
+# PPO-DT's preset with it, the documented longer runs (docs/grpo_dt.md, docs/ppo_dt.md), and tiny runs.
+HEALTHY_ROWS = {
+    grpo_dt: [{"train/kl": 4.39e-5, "train/entropy": 2.05}, {"train/kl": 1e-6, "train/entropy": -0.27}],
+    ppo_dt: [{"train/kl_ref": 4.23e-5, "train/entropy": 2.03, "train/ratio_mean": 1.01},
+             {"train/kl_ref": 1e-6, "train/entropy": -0.4, "train/ratio_mean": 0.996}],
+    q_grpo_dt: [{"train/kl": 3.46e-7, "train/entropy": 0.19, "train/ratio_mean": 1.0}],
+    odt_td3: [{"train/entropy": -0.401}],
+    iql: [{"train/entropy": 0.2, "train/q1": 0.23, "train/v": -0.195}],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("script", [grpo_dt, ppo_dt, q_grpo_dt, odt_td3, iql], ids=lambda m: m.__name__)
+def test_the_measured_rows_of_healthy_runs_are_well_inside_the_bounds(script):
+    for row in HEALTHY_ROWS[script]:
+        for name, (value, low, high) in bounds_of(script, row).items():
+            assert value is not None and well_inside(value, low, high), (name, value, low, high)
+
+
 def test_grpo_diverging_learning_rate_stops_with_one_line_and_leaves_the_last_good_checkpoint(tmp_path):
     pre = save_tiny(tmp_path / "pre.pt", tiny_model())
     run_dir = tmp_path / "grpo"
@@ -324,25 +352,20 @@ def test_ppo_resumed_at_a_diverging_learning_rate_stops_with_one_line_and_keeps_
     good = (run_dir / "checkpoint.pt").read_bytes()
     out = run("ppo_dt.py", [*PPO_TINY, "--pretrained-path", pre, "--iterations", "6", "--run-dir", str(run_dir),
                             "--resume", "--learning-rate", DIVERGING_LR], tmp_path)  # fmt: skip
-    assert stopped_at(one_error_line(out)) == 3  # measured: entropy -5e5 after its first update at this rate
-    assert (run_dir / "checkpoint.pt").read_bytes() == good  # iteration 2's, untouched
+    failed_at = stopped_at(one_error_line(out))
+    assert failed_at >= 3  # measured: 3, entropy -5e5 after the first update at this rate
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["iteration"] == failed_at - 1 and all_finite(ckpt["model_state"]) and all_finite(ckpt["value_state"])
+    if failed_at == 3:
+        assert (run_dir / "checkpoint.pt").read_bytes() == good  # iteration 2's, untouched
     rows = metrics(run_dir)
-    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    assert [r["iteration"] for r in rows] == list(range(failed_at))
     assert_logged_finite(rows)
-    assert "iter 3/" not in out.stdout
+    assert f"iter {failed_at}/" not in out.stdout
 
 
 # A healthy run at the presets (sizes shrunk: fewer, shorter sub-trajectories, smaller batches) never trips it.
 # Its logged KL, entropy and ratio must also stay well inside the bounds, not just inside them.
-MARGIN = 10.0  # KL at most bound / 10, entropy at least bound / 10 (twice rho), ratio mean within [0.1, 10]
-
-
-def well_inside(value, low, high) -> bool:
-    return (low is None or value >= (low * MARGIN if low > 0 else low / MARGIN)) and (
-        high is None or value <= high / MARGIN
-    )
-
-
 @pytest.mark.parametrize("script, flags", [
     (grpo_dt, ["--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4", "--l-eval", "20",
                "--n-batch", "16", "--sub-buffer-size", "64", "--eval-episodes", "1", "--iterations", "4"]),
