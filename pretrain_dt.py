@@ -48,7 +48,7 @@ from common.model import (
     tanh_gaussian_entropy,
     tanh_gaussian_log_prob,
 )
-from common.runs import UserError, apply_learning_rate, check_args, prepare_run_dir
+from common.runs import UserError, apply_learning_rate, check_args, prepare_run_dir, write_config
 from common.state import BatchEnv
 from common.video import record_episode
 
@@ -220,6 +220,7 @@ def validate_args(args: Args) -> None:
                   "warmup_steps", "grad_clip", "hidden_size", "n_layer", "n_head", "init_temperature",
                   "temperature_lr", "rtg_scale", "eval_every", "eval_episodes", "eval_context", "log_every"),
         non_negative=("weight_decay",),
+        multiple_of=(("hidden_size", "n_head"),),
     )  # fmt: skip
     if not 0 <= args.dropout < 1:
         raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
@@ -317,8 +318,7 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
     os.makedirs(args.run_dir, exist_ok=True)
-    with open(os.path.join(args.run_dir, "config.json"), "w") as f:  # the resolved configuration, logged
-        json.dump(asdict(args), f, indent=1)
+    write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     ckpt_path = os.path.join(args.run_dir, "checkpoint.pt")
     metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
 

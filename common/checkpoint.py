@@ -14,6 +14,7 @@ checks again and refuses to write non-finite parameters; ``load_checkpoint`` ref
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import os
 import shlex
@@ -325,6 +326,24 @@ def _cached_checkpoint_state(path: str) -> str:
     return "finished" if ckpt.get("finished") else "unfinished"
 
 
+@contextlib.contextmanager
+def _one_pretraining_at_a_time(run_dir: str):
+    """Hold an flock on ``<run_dir>.lock``, beside the cache entry: two finetuning scripts started on the same
+    pretraining (a sweep's seeds of grpo_dt.py and ppo_dt.py) would otherwise both pretrain into one folder, the
+    second refused by its lock and its failure deleting the first's. The second waits and uses the first's."""
+    os.makedirs(os.path.dirname(run_dir), exist_ok=True)
+    fd = os.open(f"{run_dir}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another process's pretraining in {run_dir}")
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
 def pretrained_checkpoint(env_id: str, seed: int, pretrain_flags: str = "", pretrained_path: Optional[str] = None,
                           cuda: bool = True) -> str:  # fmt: skip
     """The checkpoint a finetuning script starts from: ``pretrained_path``, or pretrain_dt.py's result.
@@ -343,19 +362,20 @@ def pretrained_checkpoint(env_id: str, seed: int, pretrain_flags: str = "", pret
             raise DatasetError(f"--pretrained-path {pretrained_path} does not exist")
         return pretrained_path
     flags, run_dir, identity = pretrained_cache_dir(env_id, seed, pretrain_flags)
-    path = os.path.join(run_dir, "checkpoint.pt")
-    state = _cached_checkpoint_state(path)
-    if state == "finished":
-        print(f"using cached pretrained checkpoint {path} (data: {identity})")
+    with _one_pretraining_at_a_time(run_dir):  # another process's pretraining of this entry: wait, then use it
+        path = os.path.join(run_dir, "checkpoint.pt")
+        state = _cached_checkpoint_state(path)
+        if state == "finished":
+            print(f"using cached pretrained checkpoint {path} (data: {identity})")
+            return path
+        if state == "non-finite":
+            print(f"discarding cached pretrained checkpoint {path}: its weights are not finite")
+            shutil.rmtree(run_dir)
+        print(f"no --pretrained-path: pretraining first with pretrain_dt.py (cached in {run_dir}; data: {identity})")
+        script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrain_dt.py")
+        cmd = [sys.executable, script, "--env-id", env_id, "--seed", str(seed), "--run-dir", run_dir, "--resume"]
+        cmd += flags + ([] if cuda else ["--no-cuda"])
+        if subprocess.run(cmd).returncode != 0 or _cached_checkpoint_state(path) != "finished":
+            shutil.rmtree(run_dir, ignore_errors=True)  # never cache a failed run
+            sys.exit("error: pretraining failed (see its output above); nothing was cached")
         return path
-    if state == "non-finite":
-        print(f"discarding cached pretrained checkpoint {path}: its weights are not finite")
-        shutil.rmtree(run_dir)
-    print(f"no --pretrained-path: pretraining first with pretrain_dt.py (cached in {run_dir}; data: {identity})")
-    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrain_dt.py")
-    cmd = [sys.executable, script, "--env-id", env_id, "--seed", str(seed), "--run-dir", run_dir, "--resume"]
-    cmd += flags + ([] if cuda else ["--no-cuda"])
-    if subprocess.run(cmd).returncode != 0 or _cached_checkpoint_state(path) != "finished":
-        shutil.rmtree(run_dir, ignore_errors=True)  # never cache a failed run
-        sys.exit("error: pretraining failed (see its output above); nothing was cached")
-    return path

@@ -14,16 +14,37 @@ work so that a mistake costs nothing and deletes nothing:
 
 ``check_args`` turns each nonsense value into one line of a ``UserError``; the scripts catch it and
 exit non-zero with that message and no traceback.
+
+``prepare_run_dir`` also makes the run directory its process's, for the run's life:
+
+- it creates the directory (a path under a file, or one this user cannot write, is one line, before
+  minutes of data loading or pretraining);
+- it locks ``run.lock`` there with ``fcntl.flock``: a second process on the same directory refuses
+  with one line, naming the first one's pid. The kernel releases the lock at any exit, kill -9
+  included, so a killed run can be resumed at once; the file is not a run file (``--overwrite``
+  leaves it, the "holds a run" check ignores it) and is removed at a normal exit;
+- ``--resume`` refuses a run another script made (``config.json``'s ``script``, written by
+  ``write_config``), naming that script, before anything is read or written;
+- Ctrl-C ends in one line saying where the run stands and how to resume it (``KeyboardInterrupt``
+  is handled by a ``sys.excepthook``, so the process still dies by SIGINT: exit status 130 in a shell).
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import errno
+import fcntl
 import json
 import os
+import signal
+import sys
 from dataclasses import asdict
 from typing import Iterable, Optional
 
 import torch
+
+from common.checkpoint import checkpoint_problem, last_saved
 
 RUN_FILES = ("config.json", "metrics.jsonl", "checkpoint.pt", "checkpoint.pt.tmp")
 """What a script writes into its run directory; ``--overwrite`` deletes these and nothing else."""
@@ -34,6 +55,19 @@ MAY_CHANGE = frozenset(
 """Fields a resumed run may change: length, save/eval/log frequency, tracking, where it runs."""
 LEARNING_RATES = frozenset({"learning_rate", "kappa_lr", "temperature_lr", "value_learning_rate", "critic_lr"})
 """Fields a resumed run may change too: each script re-applies them to its restored optimisers."""
+OTHER_SCRIPT_FLAGS = 3
+"""A config.json without ``script`` is another script's when each side has this many flags the other lacks (a
+script's own older runs differ by a flag or two added since; two scripts differ by 6 or more each way: ppo_dt.py
+and grpo_dt.py by 7 and 17, pretrain_dt.py and odt_td3.py, the closest pair, by 6 and 21)."""
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+LOCK_FILE = "run.lock"
+"""The file in a run directory that ``prepare_run_dir`` locks for the run's life (it holds the owner's pid)."""
+COUNTERS = (("iteration", 0), ("update", 1))
+"""The loop counters a Ctrl-C line reports, as the scripts' ``__main__`` names them, with what makes each the
+number of the step in progress (pretrain_dt.py's ``update`` counts from 0, the others' ``iteration`` from 1)."""
+
+_held_locks: dict[str, int] = {}  # run dir -> its open, locked LOCK_FILE: never closed, held until the process ends
+_run_dir = None  # the run directory this process prepared, for the Ctrl-C line
 
 
 class UserError(Exception):
@@ -47,12 +81,13 @@ def flag(name: str) -> str:
 
 def check_args(args, positive: Iterable[str] = (), non_negative: Iterable[str] = (),
                unit_open: Iterable[str] = (), unit_half_open: Iterable[str] = (), unit_closed: Iterable[str] = (),
-               group: Iterable[str] = ()) -> None:  # fmt: skip
+               group: Iterable[str] = (), multiple_of: Iterable[tuple[str, str]] = ()) -> None:  # fmt: skip
     """Raise UserError with one line per field outside its range; fields left None (unset presets) pass.
 
     positive: > 0 (counts, sizes, lengths, frequencies, learning rates); non_negative: >= 0;
     unit_open: in (0, 1) (clip epsilon); unit_half_open: in (0, 1] (discounts, Polyak tau);
-    unit_closed: in [0, 1] (GAE lambda); group: >= 2 (a one-member group has no standard deviation).
+    unit_closed: in [0, 1] (GAE lambda); group: >= 2 (a one-member group has no standard deviation);
+    multiple_of: (a, b) pairs where a must be a multiple of b (the width of the DT's heads: hidden_size / n_head).
     """
     rules = [
         (positive, lambda v: v > 0, "must be positive"),
@@ -68,39 +103,215 @@ def check_args(args, positive: Iterable[str] = (), non_negative: Iterable[str] =
             value = getattr(args, name)
             if value is not None and not ok(value):  # NaN fails every comparison, so it is rejected too
                 problems.append(f"{flag(name)} {rule}, got {value}")
+    for a, b in multiple_of:
+        value, divisor = getattr(args, a), getattr(args, b)
+        if value is not None and divisor is not None and value > 0 and divisor > 0 and value % divisor:
+            problems.append(f"{flag(a)} {value} must be a multiple of {flag(b)} {divisor} "
+                            f"(each attention head gets {flag(a)} / {flag(b)} dimensions)")  # fmt: skip
     if problems:
         raise UserError("\n".join(problems))
 
 
-def prepare_run_dir(args, may_change: Iterable[str] = (), runtime: Iterable[str] = ()) -> Optional[str]:
-    """Check ``args.run_dir`` before any work; returns the checkpoint to resume from, or None for a new run.
+def script_name() -> str:
+    """The file name of the running script (``grpo_dt.py``): what ``config.json`` records as ``script``."""
+    return os.path.basename(getattr(sys.modules.get("__main__"), "__file__", None) or "python")
+
+
+def prepare_run_dir(args, may_change: Iterable[str] = (), runtime: Iterable[str] = (),
+                    script: Optional[str] = None) -> Optional[str]:  # fmt: skip
+    """Check ``args.run_dir`` before any work, create and lock it; returns the checkpoint to resume from, or None.
 
     ``may_change``: this script's fields a resume may change beyond MAY_CHANGE and LEARNING_RATES;
-    ``runtime``: fields filled after this check (from the data or the pretrained checkpoint), not compared.
-    With ``--overwrite`` the run files are deleted here, after every check passed.
+    ``runtime``: fields filled after this check (from the data or the pretrained checkpoint), not compared;
+    ``script``: the running script's file name (default: ``script_name()``).
+    With ``--overwrite`` the run files are deleted here, after every check passed and the lock is held.
+    The checks run again once the lock is held: what they saw cannot have been another process's run in the making.
     """
-    run_dir, resume, overwrite = args.run_dir, args.resume, getattr(args, "overwrite", False)
-    if resume and overwrite:
+    if args.resume and getattr(args, "overwrite", False):
         raise UserError("--resume continues the run in --run-dir and --overwrite deletes it: pass one of them")
+    script = script or script_name()
+    ignored = MAY_CHANGE | LEARNING_RATES | set(may_change) | set(runtime)
+    _check_run_dir(args, script, ignored)
+    lock_run_dir(args.run_dir)
+    existing, checkpoint = _check_run_dir(args, script, ignored)
+    if args.resume:
+        if checkpoint is None:
+            print(f"--resume: no checkpoint in {args.run_dir} yet, so the run starts from the beginning there")
+        return checkpoint
+    for name in existing:
+        os.remove(os.path.join(args.run_dir, name))
+        print(f"--overwrite: deleted {os.path.join(args.run_dir, name)}")
+    return None
+
+
+def _check_run_dir(args, script: str, ignored: set) -> tuple[list[str], Optional[str]]:
+    """prepare_run_dir's refusals, which read and write nothing: (the run files there, the checkpoint to resume)."""
+    run_dir = args.run_dir
     if os.path.exists(run_dir) and not os.path.isdir(run_dir):
         raise UserError(f"--run-dir {run_dir} is a file, not a directory")
+    _check_not_in_use(run_dir)
     existing = [name for name in RUN_FILES if os.path.exists(os.path.join(run_dir, name))]
     checkpoint = os.path.join(run_dir, "checkpoint.pt")
-    if resume:
-        check_same_config(run_dir, asdict(args), MAY_CHANGE | LEARNING_RATES | set(may_change) | set(runtime))
-        if os.path.exists(checkpoint):
-            return checkpoint
-        print(f"--resume: no checkpoint in {run_dir} yet, so the run starts from the beginning there")
-        return None
-    if existing and not overwrite:
+    if args.resume:
+        check_same_script(run_dir, script, asdict(args))
+        check_same_config(run_dir, asdict(args), ignored)
+        return existing, checkpoint if os.path.exists(checkpoint) else None
+    if existing and not getattr(args, "overwrite", False):
         raise UserError(
             f"--run-dir {run_dir} already holds a run ({', '.join(existing)}): pass --resume to continue it, "
             f"another --run-dir, or --overwrite to delete those files"
         )
-    for name in existing:
-        os.remove(os.path.join(run_dir, name))
-        print(f"--overwrite: deleted {os.path.join(run_dir, name)}")
-    return None
+    return existing, None
+
+
+def lock_run_dir(run_dir: str) -> None:
+    """Create ``run_dir`` and lock its LOCK_FILE for this process's life; UserError if either is impossible.
+
+    The lock is ``fcntl.flock`` on an open file: the kernel drops it when the process ends, however it ends. At a
+    normal exit (sys.exit and Ctrl-C included) the lock file is removed, and the directory too if this process
+    created it and left nothing in it (a run refused during its setup leaves no trace). A process that locked the
+    file just as it was removed sees that it holds a file no longer there, and locks the new one.
+    """
+    global _run_dir
+    key = os.path.realpath(run_dir)
+    if key in _held_locks:  # this process holds it already (prepare_run_dir called twice)
+        return
+    created = not os.path.isdir(run_dir)
+    path = os.path.join(run_dir, LOCK_FILE)
+    while True:
+        try:
+            os.makedirs(run_dir, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise UserError(f"--run-dir {run_dir} cannot be used: {_why(run_dir, e)}") from None
+        _lock_or_refuse(fd, run_dir)
+        try:
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)  # the file was removed after we opened it: lock the one there now
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _held_locks[key] = fd
+    _run_dir = run_dir
+    atexit.register(_release, run_dir, created)
+    if sys.excepthook is sys.__excepthook__:
+        sys.excepthook = _interrupted
+
+
+def _lock_or_refuse(fd: int, run_dir: str, mode: int = fcntl.LOCK_EX) -> None:
+    """flock ``fd`` (run_dir's LOCK_FILE, open), or close it and raise UserError naming the process holding it."""
+    try:
+        fcntl.flock(fd, mode | fcntl.LOCK_NB)
+    except BlockingIOError:
+        owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise UserError(f"--run-dir {run_dir} is in use by another process (pid {owner}, which holds the lock on "
+                        f"{LOCK_FILE} there): wait for it to end, or pass another --run-dir") from None  # fmt: skip
+
+
+def _check_not_in_use(run_dir: str) -> None:
+    """UserError if another process holds run_dir's lock; reads only (a read-only fd can be flocked), creates nothing.
+
+    Checked first, so that a second process says the directory is in use, not what the first has written so far."""
+    try:
+        fd = os.open(os.path.join(run_dir, LOCK_FILE), os.O_RDONLY)
+    except OSError:
+        return  # no lock file (or none readable): nobody holds it; lock_run_dir decides
+    if os.path.realpath(run_dir) in _held_locks:  # this process's own
+        os.close(fd)
+        return
+    _lock_or_refuse(fd, run_dir, fcntl.LOCK_SH)  # shared: two processes probing at once do not refuse each other
+    os.close(fd)  # closing drops the probe's lock
+
+
+def _release(run_dir: str, created: bool) -> None:
+    """At exit: remove the lock file (still locked, so no other process is between its open and its check), then
+    the directory if this process created it and nothing is in it."""
+    with contextlib.suppress(OSError):
+        os.remove(os.path.join(run_dir, LOCK_FILE))
+        if created:
+            os.rmdir(run_dir)  # only if empty: fails (suppressed) once the run has written anything
+
+
+def _why(path: str, error: OSError) -> str:
+    """Why ``path`` cannot be created: the ancestor that is a file, else the system's reason."""
+    if error.errno == errno.ENOTDIR:
+        parent = os.path.dirname(os.path.abspath(path))
+        while parent and not os.path.exists(parent):
+            parent = os.path.dirname(parent)
+        if os.path.isfile(parent):
+            return f"{parent} is a file, not a directory"
+    return f"{error.strerror} ({error.filename or path})"
+
+
+def _interrupted(exc_type, exc, tb) -> None:
+    """sys.excepthook: a KeyboardInterrupt (Ctrl-C) becomes one line saying where to resume; the rest as usual.
+
+    The step in progress is the ``__main__`` module's loop counter (COUNTERS); the last checkpoint is the one this
+    process saved last, else the one on disk. Python still ends the process by SIGINT after this hook.
+    """
+    if not issubclass(exc_type, KeyboardInterrupt) or _run_dir is None:
+        return sys.__excepthook__(exc_type, exc, tb)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt this line
+    print(interrupted_line(_run_dir, vars(sys.modules["__main__"])), file=sys.stderr)
+
+
+def interrupted_line(run_dir: str, counters: dict) -> str:
+    """The Ctrl-C line: the step in progress (from ``counters``), the last checkpoint and the command to resume."""
+    at = next((f"{name} {counters[name] + offset}" for name, offset in COUNTERS
+               if isinstance(counters.get(name), int)), None)  # fmt: skip
+    where = f"interrupted at {at}" if at else "interrupted before the first iteration"
+    checkpoint = os.path.join(run_dir, "checkpoint.pt")
+    saved = last_saved(checkpoint)
+    if saved is None and os.path.exists(checkpoint):
+        try:
+            ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+            saved = next((f"{name} {ck[name]}" for name, _ in COUNTERS if name in ck), "?")
+        except Exception:  # an unreadable checkpoint: --resume will say so itself
+            saved = "unreadable"
+    if saved is None:
+        return f"error: {where}, before the run's first checkpoint; --resume --run-dir {run_dir} starts it again"
+    return f"error: {where}; resume with --resume --run-dir {run_dir} (last checkpoint: {saved})"
+
+
+def write_config(args, script: Optional[str] = None) -> None:
+    """Write ``args`` (the resolved configuration) to run_dir/config.json, with the ``script`` that runs it first.
+
+    ``--resume`` refuses a run whose ``script`` is another one (``check_same_script``).
+    """
+    with open(os.path.join(args.run_dir, "config.json"), "w") as f:
+        json.dump({"script": script or script_name(), **asdict(args)}, f, indent=1)
+
+
+def check_same_script(run_dir: str, script: str, config: dict) -> None:
+    """A resume must run the script that made the run: UserError naming it, before anything is read or written.
+
+    config.json records ``script`` since it was added; an older run is judged by its flags: a config with several
+    flags this script does not take (and lacking several it takes) is another script's, named by its exp_name.
+    """
+    config_path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(config_path):
+        return
+    try:
+        with open(config_path) as f:
+            saved = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return  # check_same_config says so
+    if not isinstance(saved, dict):
+        return
+    made_by, why = saved.get("script"), "its config.json says so"
+    if made_by is None:
+        theirs, ours = set(saved) - set(config), set(config) - set(saved)
+        if len(theirs) < OTHER_SCRIPT_FLAGS or len(ours) < OTHER_SCRIPT_FLAGS:
+            return  # this script's run, from before a flag or two were added or renamed
+        guess = f"{saved.get('exp_name')}.py"
+        made_by = guess if os.path.isfile(os.path.join(REPO_ROOT, guess)) else "another script"
+        why = f"by its exp_name; it has {', '.join(flag(k) for k in sorted(theirs)[:3])}, which {script} does not take"
+    if made_by != script:
+        raise UserError(f"--resume: {run_dir} holds a run of {made_by}, not of {script} ({why}): resume it with "
+                        f"{made_by}, or pass another --run-dir; nothing was changed")  # fmt: skip
 
 
 def check_same_config(run_dir: str, config: dict, may_change: Iterable[str]) -> None:
@@ -148,8 +359,15 @@ def apply_learning_rate(optimizer: torch.optim.Optimizer, lr: float, scheduler=N
         group["lr"] = lr
 
 
-def check_checkpoint_file(path: str, what: str = "--pretrained-path") -> None:
-    """UserError unless ``path`` is a file torch can read holding a model (model_config and model_state)."""
+def check_checkpoint_file(path: str, what: str = "--pretrained-path", args=None,
+                          from_checkpoint: Iterable[str] = ()) -> dict:  # fmt: skip
+    """UserError unless ``path`` is a file torch can read holding a usable model; returns the checkpoint.
+
+    Usable: model_config and model_state, and no ``checkpoint_problem`` (non-finite arrays, a state_std of 0).
+    With ``args``, each ``from_checkpoint`` field (the model's shape, its RTG scale: what the checkpoint decides)
+    that the command line sets to another value than the checkpoint's is an error naming both: the run would
+    otherwise use the checkpoint's value while the user believes theirs (and config.json recorded theirs).
+    """
     if not os.path.exists(path):
         raise UserError(f"{what} {path} does not exist")
     if os.path.isdir(path):
@@ -160,3 +378,33 @@ def check_checkpoint_file(path: str, what: str = "--pretrained-path") -> None:
         raise UserError(f"{what} {path} is not a checkpoint ({type(e).__name__})") from None
     if not isinstance(ckpt, dict) or "model_config" not in ckpt or "model_state" not in ckpt:
         raise UserError(f"{what} {path} is not a PureDT checkpoint (no model_config / model_state)")
+    problem = checkpoint_problem(ckpt)
+    if problem is not None:
+        raise UserError(f"{what} {path}: {problem}; this checkpoint cannot be used")
+    given = given_flags()
+    differ = [(name, getattr(args, name), checkpoint_value(ckpt, name)) for name in from_checkpoint if name in given]
+    differ = [(name, mine, theirs) for name, mine, theirs in differ if mine != theirs]
+    if differ:
+        raise UserError("\n".join(f"{flag(name)} {mine} contradicts {what} {path}, which has {name} {theirs}: "
+                                   "drop the flag (the checkpoint decides it) or pass another checkpoint"
+                                   for name, mine, theirs in differ))  # fmt: skip
+    return ckpt
+
+
+def checkpoint_value(ckpt: dict, name: str):
+    """An Args field's value in a checkpoint: ``context`` is the model's max_length, a model field its
+    model_config entry, anything else (rtg_scale) the checkpoint's own entry."""
+    config = ckpt["model_config"]
+    if name == "context":
+        return config["max_length"]
+    return config[name] if name in config else ckpt.get(name)
+
+
+def given_flags(argv: Optional[list[str]] = None) -> set[str]:
+    """The Args fields the command line sets (``--hidden-size 128``, ``--hidden_size=128``; default sys.argv).
+
+    A default or preset can equal what the user typed, so only the command line tells "the user asked for
+    this" from "nobody said": a checkpoint may decide a field nobody set, never one the user set otherwise.
+    """
+    argv = sys.argv[1:] if argv is None else argv
+    return {token[2:].partition("=")[0].replace("-", "_") for token in argv if token.startswith("--")}

@@ -7,14 +7,17 @@ uninterrupted run and asks for bitwise equal metrics and weights.
 
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 
 import pytest
 import torch
 
-from common.runs import UserError, apply_learning_rate, prepare_run_dir
+from common.runs import LOCK_FILE, UserError, apply_learning_rate, check_same_script, prepare_run_dir
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ("pretrain_dt.py", "grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py", "odt_td3.py")
@@ -49,7 +52,8 @@ def cache(tmp_path_factory):
 
 def run(script, extra, run_dir, cache, pretrained=None):
     cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", "hopper-random-v2", *TINY[script], "--no-cuda"]
-    cmd += ["--run-dir", str(run_dir), *extra] + (["--pretrained-path", pretrained] if script in FINETUNING else [])
+    cmd += ["--run-dir", str(run_dir), *extra]
+    cmd += ["--pretrained-path", pretrained] if script in FINETUNING and pretrained else []
     env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
     return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
 
@@ -206,7 +210,7 @@ def test_prepare_run_dir_rules(tmp_path):
 
     args = A()
     args.run_dir = str(tmp_path / "new")
-    assert prepare_run_dir(args) is None and not os.path.exists(args.run_dir)  # creates nothing itself
+    assert prepare_run_dir(args) is None and os.listdir(args.run_dir) == [LOCK_FILE]  # created and locked, no run
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     (run_dir / "config.json").write_text(json.dumps({"iterations": 3, "save_every": 1, "clip_eps": 0.2}))
@@ -223,7 +227,7 @@ def test_prepare_run_dir_rules(tmp_path):
     args.clip_eps = 0.3
     with pytest.raises(UserError, match=r"--clip-eps 0.2 -> 0.3"):
         prepare_run_dir(args)
-    assert sorted(os.listdir(run_dir)) == ["checkpoint.pt", "config.json"]
+    assert sorted(os.listdir(run_dir)) == ["checkpoint.pt", "config.json", LOCK_FILE]  # locked by the resume above
     # a field the saved config lacks (a flag added since the run started) cannot be compared: resumes
     args.clip_eps = 0.2
     (run_dir / "config.json").write_text(json.dumps({"iterations": 3, "clip_eps": 0.2}))
@@ -261,3 +265,145 @@ def test_apply_learning_rate_after_a_restore_with_warmup():
     sched3.load_state_dict(saved[1])
     apply_learning_rate(opt3, 1e-3, sched3)
     assert opt3.param_groups[0]["lr"] == saved[0]["param_groups"][0]["lr"]
+
+
+# ---- the run directory is the run's own: created and checked first, locked, one script's --------------
+
+
+def test_a_run_dir_under_a_file_or_unwritable_is_one_line_before_any_pretraining(tmp_path, cache):
+    """Failed before: grpo_dt.py pretrained first (into the cache), then a traceback at os.makedirs."""
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    pretraining = ["--pretrain-flags=" + " ".join(TINY["pretrain_dt.py"] + ["--num-updates", "4"])]
+    cold = tmp_path / "cold_cache"  # no pretraining cached yet: one would start if the run dir were checked late
+    line = one_line_error(run("grpo_dt.py", ["--iterations", "1", *pretraining], notes / "run", cold))
+    assert line == f"error: --run-dir {notes / 'run'} cannot be used: {notes} is a file, not a directory"
+    assert notes.read_text() == "my notes" and not cold.exists()
+    # Tests run as root, whom permission bits do not stop; the kernel refuses even root a directory in /sys.
+    unwritable = "/sys/puredt_test_run"
+    if os.access("/sys", os.W_OK) and not os.path.exists(unwritable):
+        try:
+            os.mkdir(unwritable)
+            os.rmdir(unwritable)
+            pytest.skip("/sys is writable here")
+        except OSError:
+            pass
+    line = one_line_error(run("pretrain_dt.py", ["--num-updates", "4"], unwritable, cold))
+    assert line.startswith(f"error: --run-dir {unwritable} cannot be used: ") and not os.path.exists(unwritable)
+
+
+@pytest.mark.parametrize("made_by, resumed_by", [("grpo_dt.py", "ppo_dt.py"), ("ppo_dt.py", "grpo_dt.py"),
+                                                 ("pretrain_dt.py", "grpo_dt.py")])  # fmt: skip
+def test_resume_refuses_another_scripts_run_naming_it(made_by, resumed_by, tiny_checkpoint, tmp_path, cache):
+    """Failed before: KeyError tracebacks, and the other script's config.json overwritten."""
+    run_dir = tmp_path / "run"
+    length = LENGTH.get(made_by, "--iterations")
+    ok(run(made_by, [length, "1" if length == "--iterations" else "4"], run_dir, cache, tiny_checkpoint))
+    assert json.loads((run_dir / "config.json").read_text())["script"] == made_by
+    assert LOCK_FILE not in os.listdir(run_dir)  # removed at the end of the run
+    before = files(run_dir)
+    line = one_line_error(run(resumed_by, ["--iterations", "2", "--resume"], run_dir, cache, tiny_checkpoint))
+    assert line == (f"error: --resume: {run_dir} holds a run of {made_by}, not of {resumed_by} (its config.json says "
+                    f"so): resume it with {made_by}, or pass another --run-dir; nothing was changed")  # fmt: skip
+    assert files(run_dir) == before
+    # a run from before config.json recorded its script: told apart by its flags, named by its exp_name
+    config = json.loads((run_dir / "config.json").read_text())
+    del config["script"]
+    (run_dir / "config.json").write_text(json.dumps(config))
+    before = files(run_dir)
+    line = one_line_error(run(resumed_by, ["--iterations", "2", "--resume"], run_dir, cache, tiny_checkpoint))
+    assert f"holds a run of {made_by}, not of {resumed_by} (by its exp_name; it has --" in line
+    assert files(run_dir) == before
+
+
+def test_check_same_script_on_old_runs(tmp_path):
+    """A config.json without ``script``: this script's own older run (a flag or two apart) resumes; another's not."""
+    config = {"exp_name": "grpo_dt", "seed": 1, "l_traj": 15, "group_size": 16, "n_reset_points": 8, "kappa_lr": 1e-4}
+    old = {k: v for k, v in config.items() if k != "kappa_lr"} | {"renamed_flag": 1}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    check_same_script(str(tmp_path), "grpo_dt.py", config)  # passes
+    ppo = {"exp_name": "ppo_dt", "seed": 1, "k_ppo": 4, "c_train": 20, "gae_lambda": 0.95, "kappa_lr": 1e-4}
+    (tmp_path / "config.json").write_text(json.dumps(ppo))
+    expected = r"of ppo_dt.py, not of grpo_dt.py \(by its exp_name; it has --c-train, --gae-lambda, --k-ppo, which grpo"
+    with pytest.raises(UserError, match=expected):
+        check_same_script(str(tmp_path), "grpo_dt.py", config)
+    (tmp_path / "config.json").write_text(json.dumps(ppo | {"exp_name": "sweep_7"}))
+    with pytest.raises(UserError, match="holds a run of another script, not of grpo_dt.py"):
+        check_same_script(str(tmp_path), "grpo_dt.py", config)
+
+
+def start(script, extra, run_dir, cache):
+    """run() in the background: a Popen with pipes."""
+    cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", "hopper-random-v2", *TINY[script], "--no-cuda",
+           "--run-dir", str(run_dir), *extra]  # fmt: skip
+    env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+
+
+def wait_for(condition, process, timeout=120.0):
+    """Poll until condition() holds, while ``process`` runs (its output if it ends first)."""
+    t0 = time.time()
+    while not condition():
+        assert process.poll() is None, process.communicate()
+        assert time.time() - t0 < timeout
+        time.sleep(0.1)
+
+
+def test_a_second_process_on_the_same_run_dir_refuses_and_the_lock_dies_with_the_first(tmp_path, cache):
+    """Failed before: both processes ran to exit 0, their metrics.jsonl rows of two seeds interleaved."""
+    run_dir = tmp_path / "run"
+    first = start("pretrain_dt.py", ["--num-updates", "100000", "--save-every", "20"], run_dir, cache)
+    try:
+        wait_for(lambda: (run_dir / LOCK_FILE).exists() and (run_dir / LOCK_FILE).read_text().strip(), first)
+        time.sleep(0.5)
+        for extra in (["--seed", "2"], ["--seed", "2", "--overwrite"], ["--resume"]):
+            line = one_line_error(run("pretrain_dt.py", ["--num-updates", "8", *extra], run_dir, cache))
+            assert line == (f"error: --run-dir {run_dir} is in use by another process (pid {first.pid}, which "
+                            f"holds the lock on {LOCK_FILE} there): wait for it to end, or pass another "
+                            "--run-dir")  # fmt: skip
+        wait_for(lambda: (run_dir / "checkpoint.pt").exists(), first)
+        assert first.poll() is None  # the first run went on, alone
+    finally:
+        first.kill()  # SIGKILL: no clean-up of its own, the kernel drops the lock
+        first.communicate()
+    updates = [json.loads(r)["update"] for r in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert updates == sorted(updates)  # one run's rows: a second run's would start again from the first updates
+    assert json.loads((run_dir / "config.json").read_text())["seed"] == 1  # the refused runs wrote nothing
+    saved = torch.load(run_dir / "checkpoint.pt", weights_only=False)["update"]
+    out = ok(run("pretrain_dt.py", ["--num-updates", str(saved + 4), "--resume"], run_dir, cache))
+    assert f"resumed from {run_dir / 'checkpoint.pt'} at update {saved}" in out.stdout
+
+
+def test_ctrl_c_is_one_line_saying_where_to_resume_and_the_resume_is_exact(tiny_checkpoint, tmp_path, cache):
+    """A real SIGINT mid-run. Failed before: a 27-line KeyboardInterrupt traceback. The process still dies by
+    SIGINT (a shell's exit status 130), and the resume from the line's checkpoint is the uninterrupted run, bitwise."""
+    part = tmp_path / "part"
+    process = start("grpo_dt.py", ["--iterations", "1000", "--save-every", "2", "--pretrained-path", tiny_checkpoint],
+                    part, cache)  # fmt: skip
+
+    def rows() -> int:
+        return len((part / "metrics.jsonl").read_text().splitlines()) if (part / "metrics.jsonl").exists() else 0
+
+    wait_for(lambda: rows() >= 4, process)  # iterations 0..3 logged, the checkpoint of iteration 2 written
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == -signal.SIGINT, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    expected = r"error: interrupted at iteration (\d+); resume with --resume --run-dir {} \(last checkpoint: "
+    expected += r"iteration (\d+)\)"
+    match = re.fullmatch(expected.format(re.escape(str(part))), lines[0])
+    assert match, lines[0]
+    at, saved = int(match[1]), int(match[2])
+    assert at >= 4 and saved >= 2 and saved % 2 == 0 and at - 2 <= saved < at
+    assert torch.load(part / "checkpoint.pt", weights_only=False)["iteration"] == saved
+    assert sorted(os.listdir(part)) == ["checkpoint.pt", "config.json", "metrics.jsonl"]  # no .tmp, no lock file
+    total = str(saved + 2)
+    ok(run("grpo_dt.py", ["--iterations", total, "--resume"], part, cache, tiny_checkpoint))
+    ok(run("grpo_dt.py", ["--iterations", total], tmp_path / "full", cache, tiny_checkpoint))
+    assert metrics(part) == metrics(tmp_path / "full")
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)
+    b = torch.load(part / "checkpoint.pt", weights_only=False)
+    for key in a["model_state"]:
+        assert torch.equal(a["model_state"][key], b["model_state"][key]), key
+    assert a["numpy_rng"] == b["numpy_rng"] and torch.equal(a["torch_rng"], b["torch_rng"])
