@@ -468,16 +468,16 @@ def choose_reset_points(model, replay, n_traj, k, rng, mode, device) -> list[tup
     """
     lengths = np.array([tr["length"] for tr in replay], dtype=np.float64)
     picked = rng.choice(len(replay), size=n_traj, replace=True, p=lengths / lengths.sum())
-    points = []
+    points, probs = [], {}  # p_h per trajectory: one forward per distinct trajectory (picks repeat: with replacement)
     for j in picked:
         tr = replay[j]
-        if mode == "active":
+        if j not in probs and mode == "active":
             windows = {key: torch.as_tensor(v, device=device) for key, v in tr["windows"].items()}
             _, log_std = policy_on_windows(model, windows)
-            p = active_sampling_probs(action_variance(log_std).cpu().numpy())
-        else:
-            p = np.full(tr["length"], 1.0 / tr["length"])
-        points += [(int(j), int(h)) for h in rng.choice(tr["length"], size=k, replace=True, p=p)]
+            probs[j] = active_sampling_probs(action_variance(log_std).cpu().numpy())
+        elif j not in probs:
+            probs[j] = np.full(tr["length"], 1.0 / tr["length"])
+        points += [(int(j), int(h)) for h in rng.choice(tr["length"], size=k, replace=True, p=probs[j])]
     return points
 
 

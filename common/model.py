@@ -452,8 +452,9 @@ class ContextWindow:
         """Shift rows idx one step left and append the next (normalised) state and scaled RTG."""
         idx = torch.as_tensor(idx, device=self.device, dtype=torch.long)
         next_t = self.timesteps[idx, -1] + 1
-        for buf in (self.states, self.actions, self.rtg, self.timesteps, self.mask):
-            buf[idx] = torch.roll(buf[idx], shifts=-1, dims=1)
+        if self.c > 1:  # shift left; the newest slot of every buffer is written below (a context of 1 only writes)
+            for buf in (self.states, self.actions, self.rtg, self.timesteps, self.mask):
+                buf[idx, :-1] = buf[idx, 1:]
         self.states[idx, -1] = torch.as_tensor(states, dtype=torch.float32, device=self.device)
         self.actions[idx, -1] = 0.0
         self.rtg[idx, -1, 0] = torch.as_tensor(rtg, dtype=torch.float32, device=self.device)
@@ -486,7 +487,10 @@ class ContextWindow:
         bufs = (self.states, self.actions, self.rtg, self.timesteps, self.mask)
         if rows is not None:
             idx = torch.as_tensor(rows, device=self.device, dtype=torch.long)
-            bufs = tuple(b[idx] for b in bufs)
+            if len(idx) == self.n and torch.equal(idx, torch.arange(self.n, device=self.device)):
+                rows = None  # every row in order: the buffers themselves, no gathered copy
+            else:
+                bufs = tuple(b[idx] for b in bufs)
         states, actions, rtg, timesteps, mask = bufs
         mask = mask if not bool(mask.all()) else None
         if model.cfg.backbone == "reinformer":  # first pass: R_hat_t into the newest RTG slot (Reinformer eval.py)
