@@ -97,7 +97,8 @@ def save_tiny(path, **changes):
 )  # fmt: skip
 def test_a_flag_that_contradicts_the_checkpoint_is_one_line(script, flags, expected, tiny_checkpoint, tmp_path, cache):
     """Failed before: odt_td3.py ran the checkpoint's 16-wide model and recorded --hidden-size 128 in config.json."""
-    line = one_line_error(run(script, flags, tmp_path / "run", cache, tiny_checkpoint))
+    extra = ["--activation", "silu"] if script == "odt_td3.py" else []  # the tiny checkpoint's (see below)
+    line = one_line_error(run(script, ["--iterations", "1", *extra, *flags], tmp_path / "run", cache, tiny_checkpoint))
     assert line == f"error: {expected.format(tiny_checkpoint)}: drop the flag (the checkpoint decides it) or pass " \
                    "another checkpoint"  # fmt: skip
     assert not (tmp_path / "run").exists()
@@ -132,7 +133,8 @@ def test_a_checkpoint_with_nan_statistics_or_a_zero_std_is_one_line(script, entr
         bad, expected = np.where(np.arange(11) == 3, 0.0, 1.0).astype(np.float32), "'state_std' is not positive at " \
                                                                                    "index 3 (0.0)"  # fmt: skip
     path = save_tiny(tmp_path / "pre.pt", **{entry: bad})
-    line = one_line_error(run(script, [], tmp_path / "run", cache, path))
+    extra = ["--activation", "silu"] if script == "odt_td3.py" else []
+    line = one_line_error(run(script, ["--iterations", "1", *extra], tmp_path / "run", cache, path))
     assert line == f"error: --pretrained-path {path}: {expected}; this checkpoint cannot be used"
     assert not (tmp_path / "run").exists()
 
@@ -189,7 +191,8 @@ def test_a_width_that_the_heads_do_not_divide_is_one_line(script, tmp_path, cach
 
 def test_more_workers_than_environments_is_one_line(tiny_checkpoint, tmp_path, cache):
     """2 x 2 x 4 = 16 sub-trajectory environments. Failed before: AssertionError in common/state.py's BatchEnv."""
-    line = one_line_error(run("grpo_dt.py", ["--num-workers", "17"], tmp_path / "run", cache, tiny_checkpoint))
+    out = run("grpo_dt.py", ["--iterations", "1", "--num-workers", "17"], tmp_path / "run", cache, tiny_checkpoint)
+    line = one_line_error(out)
     assert line == "error: --num-workers 17 is more than the 16 environments it splits (--n-traj-sample x " \
                    "--n-reset-points x --group-size)"  # fmt: skip
 
