@@ -471,6 +471,12 @@ class _EnvGroup:
             self._pool.shutdown()
         for env in self.envs:
             env.close()
+            # The cached _EnvAccess refers back to the env (its TimeLimit is the outer wrapper): a
+            # reference cycle, so without this a closed env, with its MjModel and MjData (~1 MiB
+            # resident for Hopper), lives until Python's next full collection, which a run holding
+            # a large replay makes rare; evaluations that build environments every iteration then
+            # grow the heap. Dropping the cache lets reference counting free the env at once.
+            env.__dict__.pop("_puredt_state_access", None)
 
 
 def _worker(conn, name: str, n: int, num_threads: int = 1):
