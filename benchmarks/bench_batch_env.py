@@ -20,7 +20,9 @@ counts in the mode's time; the floor restores too). Two regimes:
              trained policy whose episodes last.
 
 Each mode runs ``--repeats`` times, interleaved with the others; the table gives the median and the
-range. On a shared machine, compare only figures of one run.
+range of env steps/s, and the median CPU time per env step of this process (all its threads; not
+the workers'), which other jobs on the machine disturb less than wall time. On a shared machine,
+compare only figures of one run.
 
     python benchmarks/bench_batch_env.py                                   # Hopper, 256 and 512 envs
     python benchmarks/bench_batch_env.py --env-id ant-random-v2 --n-envs 256 --steps 100
@@ -184,22 +186,26 @@ def main(args: Args):
                 "mj_step floor, 2 threads": Floor(args.env_id, n, 2),
             }
             rates = {k: [] for k in modes}
+            cpu_us = {k: [] for k in modes}
             ended = {}
             for rep in range(args.repeats):
                 for k, m in modes.items():
+                    c0 = time.process_time()  # this process's CPU, all its threads (not the workers')
                     if isinstance(m, Floor):
                         s, t, e = m.run(snaps, regime, family, args.steps, args.seed + rep, spec.obs_dim, spec.act_dim)
                     else:
                         s, t, e = run_batch(m, snaps, regime, family, args.steps, args.seed + rep)
                     rates[k].append(s / t)
+                    cpu_us[k].append(1e6 * (time.process_time() - c0) / s)
                     ended[k] = e
             print(f"\n{regime}, {n} envs (episodes ended per run: {ended['gym']}; load average "
                   f"{os.getloadavg()[0]:.1f})")  # fmt: skip
-            print(f"  {'mode':28s} {'env steps/s (median)':>22s} {'range':>18s} {'vs gym':>8s}")
+            print(f"  {'mode':28s} {'env steps/s (median)':>22s} {'range':>18s} {'vs gym':>8s} {'CPU us/step':>12s}")
             base = float(np.median(rates["gym"]))
             for k, r in rates.items():
                 med = float(np.median(r))
-                print(f"  {k:28s} {med:22.0f} {min(r):8.0f}-{max(r):<9.0f} {med / base:7.2f}x")
+                cpu = "" if "workers" in k else f"{np.median(cpu_us[k]):12.1f}"
+                print(f"  {k:28s} {med:22.0f} {min(r):8.0f}-{max(r):<9.0f} {med / base:7.2f}x {cpu}")
             for m in modes.values():
                 m.close()
 

@@ -318,7 +318,9 @@ def _locomotion_outputs(
     qpos [n, nq], qvel [n, nv] after the step; x_before / x_after [n]: the forward position the
     step differentiates (qpos[0]; Ant: the main body's xpos x); actions [n, act_dim] as given to
     the step; cfrc_ext [n, nbody, 6] (Ant). Each line repeats the gymnasium line named beside
-    it, elementwise or as a per-row sum, so every row is bitwise the single environment's value.
+    it, elementwise or as a per-row sum, so every row is bitwise the single environment's value
+    (numpy sums each contiguous row in the order it sums the env's own 1-D array; the tests check
+    it on every family's rows).
     """
     x_velocity = (x_after - x_before) / rule.dt  # step: (x_position_after - x_position_before) / self.dt
     if rule.family == "ant":
