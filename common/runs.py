@@ -50,9 +50,10 @@ RUN_FILES = ("config.json", "metrics.jsonl", "checkpoint.pt", "checkpoint.pt.tmp
 """What a script writes into its run directory; ``--overwrite`` deletes these and nothing else."""
 MAY_CHANGE = frozenset(
     {"iterations", "num_updates", "save_every", "eval_every", "log_every", "track", "wandb_project_name",
-     "wandb_entity", "run_dir", "resume", "overwrite", "exp_name", "cuda", "num_workers"}
+     "wandb_entity", "run_dir", "resume", "overwrite", "exp_name", "cuda", "num_workers", "download"}
 )  # fmt: skip
-"""Fields a resumed run may change: length, save/eval/log frequency, tracking, where it runs."""
+"""Fields a resumed run may change: length, save/eval/log frequency, tracking, where it runs, and whether the
+dataset is fetched first (--download puts the same file where the loader looks: the data does not change)."""
 LEARNING_RATES = frozenset({"learning_rate", "kappa_lr", "temperature_lr", "value_learning_rate", "critic_lr"})
 """Fields a resumed run may change too: each script re-applies them to its restored optimisers."""
 OTHER_SCRIPT_FLAGS = 3

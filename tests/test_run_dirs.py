@@ -207,6 +207,7 @@ def test_prepare_run_dir_rules(tmp_path):
         save_every: int = 1
         clip_eps: float = 0.2
         learning_rate: float = 1e-4
+        download: bool = False
 
     args = A()
     args.run_dir = str(tmp_path / "new")
@@ -224,6 +225,10 @@ def test_prepare_run_dir_rules(tmp_path):
     args.overwrite = False
     args.iterations, args.save_every = 10, 5  # may change
     assert prepare_run_dir(args) == str(run_dir / "checkpoint.pt")
+    (run_dir / "config.json").write_text(json.dumps({"iterations": 3, "clip_eps": 0.2, "download": False}))
+    args.download = True  # fetching the same file first does not change the algorithm: may change
+    assert prepare_run_dir(args) == str(run_dir / "checkpoint.pt")
+    (run_dir / "config.json").write_text(json.dumps({"iterations": 3, "save_every": 1, "clip_eps": 0.2}))
     args.clip_eps = 0.3
     with pytest.raises(UserError, match=r"--clip-eps 0.2 -> 0.3"):
         prepare_run_dir(args)
