@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing as mp
+import signal
 import traceback
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -483,6 +484,9 @@ class _EnvGroup:
 
 def _worker(conn, name: str, n: int, num_threads: int = 1):
     """Worker process: owns an ``_EnvGroup`` and runs the parent's (method, args) requests."""
+    # Ctrl-C in a terminal reaches the whole process group: the parent reports it in one line and closes
+    # the workers, so a worker ignores it rather than print a KeyboardInterrupt traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     group = None
     try:
         group = _EnvGroup(name, n, num_threads)

@@ -284,3 +284,16 @@ def test_batch_env_on_never_reset_envs_restores_and_resets(family):
     obs = batch.reset(seed=SEED_A)
     assert obs.shape == (2, batch.obs_dim) and np.isfinite(obs).all() and batch.alive.all()
     batch.close()
+
+
+def test_a_worker_ignores_ctrl_c_and_keeps_stepping():
+    """Ctrl-C reaches every process of a terminal's group: the workers leave it to the parent (one line, no
+    traceback per worker) and stay usable until the parent closes them."""
+    import os
+    import signal
+
+    with BatchEnv(NAMES["hopper"], 2, num_workers=1) as batch:
+        batch.reset(seed=3)
+        os.kill(batch._procs[0].pid, signal.SIGINT)
+        obs, reward, terminated, truncated = batch.step(np.zeros((2, batch.act_dim)))
+        assert batch._procs[0].is_alive() and np.isfinite(obs).all() and reward.shape == (2,)
