@@ -66,7 +66,7 @@ class Args:
     seed: int = 1
     """seed of the run"""
     torch_threads: int = 1
-    """OMP_NUM_THREADS of the run (0: torch's default); on a busy 2-core machine 2 threads ran 4x slower"""
+    """OMP_NUM_THREADS of the run (0: torch's default); 2 threads were several times slower on a busy 2-core machine"""
     env: list[str] = field(default_factory=list)
     """extra environment variables of the run, NAME=VALUE (e.g. MALLOC_ARENA_MAX=2)"""
     extra: str = ""
