@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import tyro
 
-from common.checkpoint import check_diverged, check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
 from common.model import (
@@ -55,6 +55,7 @@ from common.model import (
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
 )
+from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
     UserError,
     apply_learning_rate,

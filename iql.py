@@ -46,10 +46,11 @@ import torch
 import torch.nn as nn
 import tyro
 
-from common.checkpoint import check_diverged, check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
 from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, returns_to_go, sample_trajectory_indices
 from common.envs import DatasetError, get_spec
 from common.model import ContextWindow, build_optimizer, tanh_gaussian_entropy, tanh_gaussian_log_prob
+from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
     UserError,
     apply_learning_rate,

@@ -42,7 +42,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from common.checkpoint import check_diverged, check_finite, load_checkpoint, pretrained_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
 from common.datasets import check_dataset_file, download_d4rl, load_trajectories, returns_to_go
 from common.envs import DatasetError, get_spec
 from common.model import (
@@ -56,6 +56,7 @@ from common.model import (
     tanh_gaussian_mean_action,
     tanh_gaussian_sample,
 )
+from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
     UserError,
     apply_learning_rate,

@@ -1,6 +1,6 @@
 """The pretraining cache cannot serve a stale or broken model (issue 9, section 3).
 
-``common.checkpoint.pretrained_checkpoint`` keys its cache by (dataset, seed, flags, the data's identity, the
+``common.pretrain_cache.pretrained_checkpoint`` keys its cache by (dataset, seed, flags, the data's identity, the
 pretraining code's hash), splits ``--pretrain-flags`` as a shell would, and never keeps a run that failed or a
 checkpoint with non-finite weights.
 """
@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-import common.checkpoint as checkpoint
-from common.checkpoint import load_checkpoint, pretrained_cache_dir, pretrained_checkpoint, save_checkpoint
+import common.pretrain_cache as pretrain_cache
+from common.checkpoint import load_checkpoint, save_checkpoint
 from common.datasets import data_identity
 from common.envs import DatasetError
 from common.model import DecisionTransformer, DTConfig
+from common.pretrain_cache import pretrained_cache_dir, pretrained_checkpoint
 
 TINY = ("--hidden-size 16 --n-layer 1 --n-head 1 --batch-size 8 --context 4 --eval-every 10 --eval-episodes 1 "
         "--log-every 5 --warmup-steps 5 --num-updates 3")  # fmt: skip
@@ -95,10 +96,10 @@ def test_a_model_trained_by_code_that_has_since_changed_is_not_reused(tmp_path, 
     """Issue 8 fixed the model's initialisation; a pretraining cached before such a fix must not reach a finetuning
     run after it. The key follows the pretraining's code: same code, same key; one edited line, a new key."""
     root = tmp_path / "checkout"
-    for name in checkpoint.PRETRAINING_SOURCES:
+    for name in pretrain_cache.PRETRAINING_SOURCES:
         (root / name).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(os.path.join(checkpoint.REPO_ROOT, name), root / name)
-    monkeypatch.setattr(checkpoint, "REPO_ROOT", str(root))
+        shutil.copy(os.path.join(pretrain_cache.REPO_ROOT, name), root / name)
+    monkeypatch.setattr(pretrain_cache, "REPO_ROOT", str(root))
     flags = f"--dataset-path {shlex.quote(write_hopper_file(tmp_path / 'data.hdf5'))} {TINY}"
     _, before, _ = pretrained_cache_dir("hopper-medium-v2", 1, flags)
     assert pretrained_cache_dir("hopper-medium-v2", 1, flags)[1] == before
