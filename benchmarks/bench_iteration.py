@@ -31,9 +31,10 @@ The checkpoints (outside the repo; see docs/grpo_dt.md "Speed" for the ones the 
         --warmup-steps 30 --eval-every 300 --no-cuda --run-dir ../bench_ckpts/pre_sac_128x3_300
     python grpo_dt.py --env-id hopper-medium-v2 --pretrained-path ../bench_ckpts/pre_sac_128x3_300/checkpoint.pt \\
         --iterations 15 --save-every 1 --no-cuda --run-dir ../bench_ckpts/grpo_sac_128x3   # the preset, unchanged
+    cp ../bench_ckpts/grpo_sac_128x3/checkpoint.pt ../bench_ckpts/grpo_sac_128x3_it15.pt   # fixed while measuring
 
     git worktree add ../ref-a267163 a267163          # the code before the speed work
-    python benchmarks/bench_iteration.py --grpo-checkpoint ../bench_ckpts/grpo_sac_128x3/checkpoint.pt \\
+    python benchmarks/bench_iteration.py --grpo-checkpoint ../bench_ckpts/grpo_sac_128x3_it15.pt \\
         --pretrained-checkpoint ../bench_ckpts/pre_sac_128x3_300/checkpoint.pt \\
         --dataset-path ../shared/data/hopper_sac_low-v5.hdf5 --baseline-root ../ref-a267163
 """
@@ -156,7 +157,9 @@ class Recorder:
 def timed(fn, *a, **k):
     t0 = time.perf_counter()
     out = fn(*a, **k)
-    return out, time.perf_counter() - t0
+    elapsed = time.perf_counter() - t0
+    print(f"  {getattr(fn, '__name__', 'phase')}: {elapsed:.2f}s", file=sys.stderr, flush=True)  # progress
+    return out, elapsed
 
 
 def make_batch_env(BatchEnv, env_id, n, num_workers, threads):
@@ -432,7 +435,7 @@ def other_scripts(root, args):
             res["odt_td3"], _ = run_script(root, "odt_td3.py", ["--env-id", args.env_id, "--dataset-path",
                                                                 args.dataset_path, *small, "--pretrain-updates", "20",
                                                                 "--iterations", "1"], tmp, "odt")  # fmt: skip
-            for name, size, n in (("pretrain_small", small, 60), ("pretrain_paper", [], 10)):
+            for name, size, n in (("pretrain_small", small, 40), ("pretrain_paper", [], 3)):
                 flags = ["--env-id", args.env_id, "--dataset-path", args.dataset_path, *size, "--num-updates", str(n),
                          "--log-every", str(n), "--eval-every", "1000000", "--no-eval-train-context",
                          "--eval-episodes", "1"]  # fmt: skip
