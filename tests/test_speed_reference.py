@@ -6,6 +6,10 @@ repeats one of those commands on the current tree and every metric the reference
 equal exactly (float equality, not approx): the same seed gives bitwise-equal runs on one machine, and
 the faster code keeps the order of every floating-point operation. Keys a later version adds are ignored;
 wall-clock keys (time/*) were left out of the references.
+
+The references were recorded on this project's machine (2-core AMD EPYC, AVX2, MKL 2024.2, torch 2.13,
+2 intra-op threads, which the runs here pin). A CPU whose kernels round differently gives other, equally
+valid numbers: there the references must be recorded again from commit a267163 before they can judge a change.
 """
 
 import json
@@ -39,7 +43,8 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("speed_reference")
     ckpt = str(tmp / CHECKPOINT)
     shutil.copy(os.path.join(DATA, CHECKPOINT), ckpt)
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(tmp / "cache")}
+    # 2 threads as recorded: MKL splits a matrix product by thread count, and the split changes its rounding
+    env = {**os.environ, "PUREDT_CACHE_DIR": str(tmp / "cache"), "OMP_NUM_THREADS": "2"}
     procs = {}
     for name, (script, flags) in RUNS.items():
         cmd = [sys.executable, os.path.join(ROOT, script), *flags, "--pretrained-path", ckpt,
@@ -67,3 +72,36 @@ def test_seeded_run_equals_the_reference_recorded_before_the_speed_work(runs, na
         assert not missing, f"iteration {ref_row['iteration']}: keys gone: {missing}"
         differ = {k: (v, row[k]) for k, v in ref_row.items() if row[k] != v}
         assert not differ, f"{name} iteration {ref_row['iteration']}: (reference, now) {differ}"
+
+
+def test_context_window_shift_equals_the_roll_it_replaces():
+    """push_step shifts by slicing; the values must be those of the torch.roll it replaced, for c = 1 and c > 1."""
+    import numpy as np
+    import torch
+
+    from common.model import ContextWindow
+
+    rng = np.random.default_rng(0)
+    for c in (1, 3):
+        w = ContextWindow(5, c, 4, 2)
+        bufs = ("states", "actions", "rtg", "timesteps", "mask")
+        w.start(np.arange(5), rng.normal(size=(5, 4)), rng.normal(size=5))
+        ref = {k: getattr(w, k).clone() for k in bufs}
+        for step in range(7):
+            idx = np.flatnonzero(rng.random(5) < 0.7)
+            s, r, a = rng.normal(size=(len(idx), 4)), rng.normal(size=len(idx)), rng.normal(size=(len(idx), 2))
+            w.push_action(idx, a)
+            w.push_step(idx, s, r)
+            t = torch.as_tensor(idx)
+            ref["actions"][t, -1] = torch.as_tensor(a, dtype=torch.float32)
+            next_t = ref["timesteps"][t, -1] + 1
+            for k in bufs:
+                ref[k][t] = torch.roll(ref[k][t], shifts=-1, dims=1)
+            ref["states"][t, -1] = torch.as_tensor(s, dtype=torch.float32)
+            ref["actions"][t, -1] = 0.0
+            ref["rtg"][t, -1, 0] = torch.as_tensor(r, dtype=torch.float32)
+            ref["timesteps"][t, -1] = next_t
+            ref["mask"][t, -1] = True
+            for k in bufs:
+                assert torch.equal(getattr(w, k), ref[k]), (c, step, k)
+        assert int(w.timesteps.max()) > 0 and bool(w.mask.any())
