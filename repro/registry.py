@@ -351,6 +351,10 @@ SCALES: dict[str, Scale] = {
 # paper's 512 x 4 makes 0.1 updates/s on this CPU), batch 64, LAMB lr 1e-3 with a warmup fixed at 500 updates
 # (10% of ODT's 5000 hopper updates), for PAPER_PRETRAIN_UPDATES updates: read off the curve measured by
 # benchmarks/pretrain_curve.py, whose checkpoint at k updates is bitwise this pretraining at k updates.
+# PROVISIONAL: ODT's hopper length. The curve reached only 1000 updates when this scale was written (DT 13.6-18.5 at
+# every context, rising; BC 18.6 at equal updates); it must be continued until no context's best score rises by
+# more than 2 points over 3 checkpoints (and the DT matches BC), and this constant set to that length (at most
+# 15000), before the first run of this scale.
 PAPER_PRETRAIN_UPDATES = "5000"
 PAPER_PRETRAIN_SEED = 100
 PAPER_SEEDS = (101, 102, 103)  # the finetuning seeds; the cpu study used 1-3, its probes 11 (none here)
@@ -358,12 +362,13 @@ PAPER_SEEDS = (101, 102, 103)  # the finetuning seeds; the cpu study used 1-3, i
 # scripts' evaluation seeds (finetuning seed + 10000: the same episodes for every method of a seed), context
 # PROTOCOL_CONTEXT and target return PROTOCOL_RTG (raw reward units), chosen from the pretraining curve: context 5
 # and target 3600 are ODT's, ODT+TD3's and IQL's own evaluation (Yan et al.'s --eval_context_length 5 and
-# --eval_rtg 3600), so their native and common scores coincide, and the shared DT at context 5 is close to its
-# best context (the curve), where the hopper preset's c_online 1 loses most of its score.
+# --eval_rtg 3600), so their native and common scores coincide, and a 1500-update DT scored 65.5 at context 5 where
+# the hopper preset's c_online 1 gave 17.6 (measured before this scale). To be confirmed on the converged DT's curve
+# (the same rule as the length: settled before the first run).
 PROTOCOL_CONTEXT = "5"
 PROTOCOL_RTG = "3600"
 # Flags the scripts do not have yet (the proposed design: docs/pretrain_dt.md, "What the scripts lack for the
-# common protocol"). A run that needs one waits (listed by the dry run, not started) until it is in the tree.
+# study's protocol"). A run that needs one waits (listed by the dry run, not started) until it is in the tree.
 PROTOCOL = ("--protocol-context", PROTOCOL_CONTEXT, "--protocol-rtg", PROTOCOL_RTG, "--eval-stochastic")
 for _script in ("grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py", "odt_td3.py", "iql.py"):
     PENDING[(_script, "--protocol-context")] = "the common evaluation protocol (--protocol-context, --protocol-rtg)"
@@ -374,8 +379,12 @@ for _flag in ("--pretrain-learning-rate", "--pretrain-batch-size", "--pretrain-s
 SMALL_MODEL = ("--hidden-size", "128", "--n-layer", "3", "--n-head", "1")
 # Where a published per-iteration setting costs too much on 2 CPU cores, the budget is cut in iterations (never
 # in per-iteration work) and the cost measured is stated here: seconds per iteration on this machine under load.
-# GRPO-DT (hopper preset, from a 1500-update DT): 25 s early, 45-50 s once episodes last longer; PPO-DT, Q-guided
-# GRPO-DT, ODT, ODT+TD3, IQL: docs/pretrain_dt.md, "Cost of one iteration".
+# GRPO-DT (hopper preset, from a 1500-update DT): 25 s early, 45-50 s once episodes last longer, about 1-1.5 h per
+# 100 iterations. ODT+TD3 (docs/pretrain_dt.md, "Cost of one iteration"): about 45-60 s per iteration on an idle
+# core, estimated from a run under load, so the baselines keep their published iteration and GRPO-DT's budget.
+# Estimate of the whole study before the speed work: study-paper ~70 CPU-hours (15 GRPO-DT runs ~19 h, 6 PPO-DT ~6 h,
+# 6 Q-guided ~9 h, 24 ODT / ODT+TD3 / control / IQL runs ~36 h), study-paper-ablation 8 more GRPO-DT runs ~10 h:
+# about 40 h on 2 cores. BASELINE_ITERATIONS 50 would spare ~18 h, at unequal iterations.
 PAPER_ITERATIONS = "100"  # GRPO-DT, PPO-DT, Q-guided GRPO-DT (the study needs >= 100 or a flat curve)
 BASELINE_ITERATIONS = "100"  # ODT, ODT+TD3, IQL: 300 updates of 256 at context 20 per iteration (published)
 
