@@ -400,16 +400,6 @@ def tanh_gaussian_kl(mu_p, log_std_p, mu_q, log_std_q) -> torch.Tensor:
     return kl.sum(-1)
 
 
-def sequence_log_prob(step_log_probs: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """log pi(tau_sub) = sum over the sub-trajectory's steps of log pi(a_t | ...): [B, L] -> [B].
-
-    Steps with mask False (padding, or after the episode ended) contribute nothing.
-    """
-    if mask is not None:
-        step_log_probs = step_log_probs * mask.to(step_log_probs.dtype)
-    return step_log_probs.sum(-1)
-
-
 # ---------------------------------------------------------------------------------------------
 # Batched inference for rollouts: one forward per environment step for all N environments.
 # ---------------------------------------------------------------------------------------------

@@ -16,8 +16,8 @@ import sys
 import h5py
 import pytest
 
-from common.checkpoint import load_checkpoint
-from common.envs import get_spec
+from common.checkpoint import CheckpointPolicy, load_checkpoint
+from common.envs import get_spec, make_env
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NAMES = ("antmaze-umaze-v2", "pen-human-v1")
@@ -55,12 +55,33 @@ def rows(run_dir):
         return [json.loads(r) for r in f]
 
 
+# D4RL's reference returns (REF_MIN_SCORE, REF_MAX_SCORE in d4rl/infos.py), written out here rather than read from
+# common/envs.py so that a wrong constant or a wrong formula there fails these tests
+D4RL_REFERENCE = {"antmaze-umaze-v2": (0.0, 1.0), "pen-human-v1": (96.262799, 3076.8331017826877)}
+EVAL_EPISODES = 1  # every run here evaluates one episode
+EPISODE_STEPS = {"antmaze-umaze-v2": 700, "pen-human-v1": 100}  # D4RL's limits; Pen never ends an episode early
+PRETRAIN_EVAL_SEED = 1 + 10_000  # pretrain_dt.py's default --seed plus its evaluation seed offset
+
+
+def d4rl_score(name, raw_return):
+    low, high = D4RL_REFERENCE[name]
+    return 100.0 * (raw_return - low) / (high - low)
+
+
 def assert_valid_score(name, row):
-    """A finite normalised score in the range the data allows (AntMaze: 0 or 100 per episode; Pen: > -50)."""
-    score = row["eval/normalized_score"]
-    assert math.isfinite(score), (name, row)
+    """The logged score is D4RL's normalisation of the logged return, and the return and length are ones the
+    environment can give: AntMaze's sparse reward is 1 at the goal, where the episode ends, so one episode returns
+    0 (and runs to the 700-step limit) or 1 (and ends before it); a Pen episode always lasts 100 steps."""
+    score, raw = row["eval/normalized_score"], row["eval/return"]
+    assert math.isfinite(score) and math.isfinite(raw), (name, row)
+    assert score == pytest.approx(d4rl_score(name, raw), rel=1e-9, abs=1e-9), (name, row)
+    length = row.get("eval/length")  # the finetuning scripts' iteration 0 logs no length
     if get_spec(name).domain == "antmaze":
-        assert 0.0 <= score <= 100.0, (name, row)
+        assert raw in (0.0, 1.0), (name, row)
+        if length is not None:
+            assert (length == EPISODE_STEPS[name]) == (raw == 0.0) and length <= EPISODE_STEPS[name], (name, row)
+    elif length is not None:
+        assert length == EPISODE_STEPS[name], (name, row)
 
 
 @pytest.fixture(scope="module", params=NAMES)
@@ -86,7 +107,22 @@ def test_pretrain_dt(pretrained):
     assert ckpt["dataset_source"] == f"d4rl-hdf5:{data}"
     assert model.cfg.state_dim == get_spec(name).obs_dim and model.cfg.act_dim == get_spec(name).act_dim
     assert [r["update"] for r in rows(run_dir) if "eval/normalized_score" in r] == [6]  # evaluated at the end
-    assert_valid_score(name, rows(run_dir)[-1])
+    row = rows(run_dir)[-1]
+    assert_valid_score(name, row)
+    # The same episode again, outside the scripts' batched evaluation: the checkpoint as a one-env policy (mean action,
+    # the checkpoint's eval RTG and context) in a plain environment from make_env, reset with the evaluation's seed.
+    policy, env = CheckpointPolicy(str(run_dir / "checkpoint.pt")), make_env(name)
+    obs, _ = env.reset(seed=PRETRAIN_EVAL_SEED)
+    policy.reset()
+    raw, reward, steps, done = 0.0, 0.0, 0, False
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(policy.act(obs, reward))
+        raw, steps, done = raw + float(reward), steps + 1, terminated or truncated
+    env.close()
+    assert steps == row["eval/length"]
+    # close, not bitwise: the scripts normalise observations in float64, CheckpointPolicy in float32 (Pen: 7e-8 apart)
+    assert raw == pytest.approx(row["eval/return"], rel=1e-4, abs=1e-6)
+    assert d4rl_score(name, raw) == pytest.approx(row["eval/normalized_score"], rel=1e-4, abs=1e-4)
 
 
 @pytest.mark.parametrize("script", list(FINETUNE))

@@ -16,7 +16,6 @@ from common.model import (
     DTConfig,
     action_variance,
     build_optimizer,
-    sequence_log_prob,
     tanh_gaussian_entropy,
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
@@ -94,19 +93,6 @@ def test_kl_matches_gaussian_kl_and_is_zero_on_itself():
     exact = tanh_gaussian_kl(mp, sp, mq, sq)
     assert exact.item() > 0.2
     assert abs(mc.item() - exact.item()) < 0.02
-
-
-def test_sequence_log_prob_is_sum_of_step_log_probs():
-    model = tiny()
-    B, K = 4, 6
-    s, a, r = torch.randn(B, K, 5), torch.tanh(torch.randn(B, K, 3)), torch.randn(B, K, 1)
-    mu, log_std = model(s, a, r)
-    step = tanh_gaussian_log_prob(mu, log_std, a)  # [B, K]
-    assert step.shape == (B, K)
-    seq = sequence_log_prob(step)
-    torch.testing.assert_close(seq, sum(step[:, t] for t in range(K)))
-    m = torch.tensor([[True] * 4 + [False] * 2] * B)
-    torch.testing.assert_close(sequence_log_prob(step, m), step[:, :4].sum(-1))
 
 
 def test_log_std_is_bounded_and_variance_is_exp_two_log_std():

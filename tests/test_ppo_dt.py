@@ -283,14 +283,17 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
     run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "2", "--save-every", "1"], tmp_path / "part")
     resumed, _ = run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "3", "--resume"], tmp_path / "part")
     assert [r["iteration"] for r in resumed] == [0, 1, 2, 3]
-    # Rollouts continue exactly; the weights agree to float rounding only, because MKL's matmul
-    # results depend on memory alignment, which differs between the two processes.
+    # Bitwise: every logged number but the timings, the policy's and the value net's weights
     for a, b in zip(full, resumed):
-        assert a["env_steps"] == b["env_steps"]
-        assert a.get("rollout/return") == b.get("rollout/return")
-        assert a["eval/normalized_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-5)
-        if "train/value_loss" in a:
-            assert a["train/value_loss"] == pytest.approx(b["train/value_loss"], rel=1e-4)
+        assert {k: v for k, v in a.items() if not k.startswith("time/")} == {
+            k: v for k, v in b.items() if not k.startswith("time/")
+        }
+    assert "train/value_loss" in full[3] and "eval/normalized_score" in full[3]  # the numbers compared include these
+    resumed_ck = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)
+    for state in ("model_state", "value_state"):
+        assert ck[state].keys() == resumed_ck[state].keys()
+        for key in ck[state]:
+            assert torch.equal(ck[state][key], resumed_ck[state][key]), (state, key)
 
 
 # ---- issue 8: ratios exactly 1 before an update, bounded ratios, the update step with hand values ----------
