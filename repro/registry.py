@@ -351,10 +351,10 @@ SCALES: dict[str, Scale] = {
 # paper's 512 x 4 makes 0.1 updates/s on this CPU), batch 64, LAMB lr 1e-3 with a warmup fixed at 500 updates
 # (10% of ODT's 5000 hopper updates), for PAPER_PRETRAIN_UPDATES updates: read off the curve measured by
 # benchmarks/pretrain_curve.py, whose checkpoint at k updates is bitwise this pretraining at k updates.
-# PROVISIONAL: ODT's hopper length. The curve reached only 1000 updates when this scale was written (DT 13.6-18.5 at
-# every context, rising; BC 18.6 at equal updates); it must be continued until no context's best score rises by
-# more than 2 points over 3 checkpoints (and the DT matches BC), and this constant set to that length (at most
-# 15000), before the first run of this scale.
+# PROVISIONAL: ODT's hopper length. The curve reached only 2000 updates when this scale was written (SAC data: DT
+# 13.6-18.5 at 1000, 28.5-37.1 at 2000, still rising; BC 27.1 at equal updates and samples); it must be continued
+# until no context's best score rises by more than 2 points over 3 checkpoints (and the DT matches BC), and this
+# constant set to that length (at most 15000), before the first run of this scale.
 PAPER_PRETRAIN_UPDATES = "5000"
 PAPER_PRETRAIN_SEED = 100
 PAPER_SEEDS = (101, 102, 103)  # the finetuning seeds; the cpu study used 1-3, its probes 11 (none here)
