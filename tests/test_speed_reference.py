@@ -7,9 +7,13 @@ equal exactly (float equality, not approx): the same seed gives bitwise-equal ru
 the faster code keeps the order of every floating-point operation. Keys a later version adds are ignored;
 wall-clock keys (time/*) were left out of the references.
 
-The references were recorded on this project's machine (2-core AMD EPYC, AVX2, MKL 2024.2, torch 2.13,
-2 intra-op threads, which the runs here pin). A CPU whose kernels round differently gives other, equally
-valid numbers: there the references must be recorded again from commit a267163 before they can judge a change.
+The runs pin the floating-point path, so that the references hold on any x86 CPU, Intel or AMD, AVX2 or
+AVX-512 (``PINNED``): MKL's conditional numerical reproducibility mode ``MKL_CBWR=COMPATIBLE`` (its
+matrix products take the same code path on every x86 CPU), ATen's ``default`` kernels instead of the
+AVX2 / AVX-512 ones it would pick by CPU, and 2 intra-op threads (MKL and ATen split a product or a
+reduction by thread count, and the split changes its rounding). Measured on this project's 2-core AMD
+EPYC (AVX2): unpinned, about 70 values per file differ from the pinned ones, so the pin does choose the
+kernels; pinned, commit a267163 gave the same files twice and the current tree gives them again.
 """
 
 import json
@@ -29,6 +33,8 @@ GRPO = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-reset-point
         "--delta-r", "0.0", "--iterations", "3", "--no-cuda"]  # fmt: skip
 PPO = ["--env-id", "hopper-random-v2", "--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2",
        "--eval-episodes", "2", "--value-hidden", "16", "--c-online", "2", "--iterations", "3", "--no-cuda"]  # fmt: skip
+PINNED = {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default", "OMP_NUM_THREADS": "2"}
+"""The same kernels on every x86 CPU (see the module docstring); the references were recorded with these."""
 RUNS = {  # reference file -> (script, flags)
     "grpo_dt_reference_metrics.jsonl": ("grpo_dt.py", GRPO),
     # context 3 (left-padded windows, shifting) and the environments in 2 worker processes
@@ -43,8 +49,7 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("speed_reference")
     ckpt = str(tmp / CHECKPOINT)
     shutil.copy(os.path.join(DATA, CHECKPOINT), ckpt)
-    # 2 threads as recorded: MKL splits a matrix product by thread count, and the split changes its rounding
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(tmp / "cache"), "OMP_NUM_THREADS": "2"}
+    env = {**os.environ, **PINNED, "PUREDT_CACHE_DIR": str(tmp / "cache")}
     procs = {}
     for name, (script, flags) in RUNS.items():
         cmd = [sys.executable, os.path.join(ROOT, script), *flags, "--pretrained-path", ckpt,
