@@ -5,6 +5,7 @@ hopper-random data), registered here the way repro/registry.py registers ``paper
 """
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -139,13 +140,28 @@ def all_registered_commands():
     return seen
 
 
+def without_pending_flags(run):
+    """The run with the flags its script does not take yet (registered in PENDING) and their values dropped."""
+    have = script_fields(run.script)
+    argv, skipping = [], False
+    for token in run.argv:
+        if token.startswith("--"):
+            skipping = (run.script, token) in registry.PENDING and token not in have
+        if not skipping:
+            argv.append(token)
+    return dataclasses.replace(run, argv=argv)
+
+
 @pytest.mark.parametrize("scale,method", sorted({(s, m) for s, m, _ in all_registered_commands()}))
 def test_every_registered_command_parses_with_its_scripts_args(scale, method):
+    """Every flag of every registered command is one its script takes, or one registered as pending; a run that
+    waits for pending flags is checked on the rest of its flags (not skipped: a typo beside a pending flag fails)."""
     runs = [r for (s, m, _), r in all_registered_commands().items() if (s, m) == (scale, method)]
-    pending = {missing_reason(r.script, r.argv) for r in runs} - {None}
-    if pending:
-        pytest.skip("; ".join(sorted(pending)))
     for run in runs:
+        assert os.path.exists(os.path.join(REPO, run.script)), run.display()
+        if missing_reason(run.script, run.argv) is not None:
+            run = without_pending_flags(run)
+            assert missing_reason(run.script, run.argv) is None, run.display()
         try:
             args = parsed(run)
         except SystemExit:
@@ -160,6 +176,16 @@ def test_a_typo_in_a_registered_flag_fails_the_parse_check():
     assert missing_reason(run.script, run.argv) is None  # not a pending flag: nothing excuses it
     with pytest.raises(SystemExit):
         parsed(run)
+
+
+def test_a_typo_beside_a_pending_flag_still_fails_the_parse_check():
+    runs = [r for r in all_registered_commands().values() if missing_reason(r.script, r.argv) is not None]
+    assert runs, "no registered command waits for a pending flag: this test has nothing to check"
+    run = runs[0]
+    flag = next(a for a in without_pending_flags(run).argv if a.startswith("--"))
+    run = dataclasses.replace(run, argv=[a + "x" if a == flag else a for a in run.argv])
+    with pytest.raises(SystemExit):
+        parsed(without_pending_flags(run))
 
 
 def test_a_methods_flag_wins_over_the_scales():
