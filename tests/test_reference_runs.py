@@ -57,15 +57,24 @@ PINNED = {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default", "OMP_NUM_T
 RUNS = {  # reference file -> (script, flags, starts from the tiny pretrained checkpoint)
     "grpo_dt_reference_metrics.jsonl": ("grpo_dt.py", GRPO, True),
     # context 3 (left-padded windows, shifting) and the environments in 2 worker processes
-    "grpo_dt_reference_metrics_c3_workers2.jsonl": ("grpo_dt.py", [*GRPO, "--c-online", "3", "--num-workers", "2"], True),
+    "grpo_dt_reference_metrics_c3_workers2.jsonl": (
+        "grpo_dt.py",
+        [*GRPO, "--c-online", "3", "--num-workers", "2"],
+        True,
+    ),
     "ppo_dt_reference_metrics.jsonl": ("ppo_dt.py", PPO, True),
     # the ablation branches: full trajectories as groups, hindsight relabeling, token ratio; uniform reset points,
     # inconsistent states, the geometric ratio with dual clipping
     "grpo_dt_ablations_reference_metrics.jsonl": (
-        "grpo_dt.py", [*GRPO, "--full-trajectory", "--hindsight-relabel", "--ratio", "token"], True),
+        "grpo_dt.py",
+        [*GRPO, "--full-trajectory", "--hindsight-relabel", "--ratio", "token"],
+        True,
+    ),
     "grpo_dt_uniform_reference_metrics.jsonl": (
-        "grpo_dt.py", [*GRPO, "--reset-sampling", "uniform", "--inconsistent-states", "--ratio", "geometric",
-                       "--dual-clip", "3.0"], True),  # fmt: skip
+        "grpo_dt.py",
+        [*GRPO, "--reset-sampling", "uniform", "--inconsistent-states", "--ratio", "geometric", "--dual-clip", "3.0"],
+        True,
+    ),  # fmt: skip
     "q_grpo_dt_reference_metrics.jsonl": ("q_grpo_dt.py", Q_GRPO, True),
     "odt_td3_reference_metrics.jsonl": ("odt_td3.py", ODT_TD3, False),
     "odt_td3_odt_mode_reference_metrics.jsonl": ("odt_td3.py", [*ODT_TD3, "--mode", "odt"], False),
