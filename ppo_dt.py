@@ -32,6 +32,11 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Optional
 
+# Set before torch loads libgomp: its idle threads then sleep instead of spinning on the cores that the
+# environments' physics threads step on between policy forwards (common/state.py, BatchEnv; measured in
+# docs/grpo_dt.md "Speed"). It changes no result; a value already in the environment is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import numpy as np
 import torch
 import torch.nn as nn

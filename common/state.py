@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing as mp
+import os
 import signal
 import traceback
 from collections.abc import Sequence
@@ -242,6 +243,20 @@ def snapshot_from_array(row: np.ndarray) -> Snapshot:
 # row is bitwise what the environment's own ``step`` returns (tests/test_batch_step.py compares
 # them step by step). Adroit and AntMaze keep gymnasium's per-environment step.
 
+_ENVS_PER_THREAD = 8
+"""A step uses at most count // 8 threads: a thread's hand-off costs tens of microseconds, a Hopper env's
+physics step about 100, so fewer envs than this are stepped faster by one thread."""
+
+
+def default_physics_threads(num_workers: int = 0) -> int:
+    """The CPUs this process may run on, shared among ``num_workers`` worker processes (at least 1 each).
+
+    Which thread steps an env never changes its result (each env is stepped by one thread, alone and in
+    order), so the default follows the machine."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cpus // max(1, num_workers))
+
+
 _QVEL_CLIP = 10
 """Hopper-v5 / Walker2d-v5 ``_get_obs``: ``np.clip(qvel, -10, 10)``."""
 
@@ -411,10 +426,11 @@ class _EnvGroup:
         """``run(lo, hi)`` over contiguous slices of range(count), one per thread, this thread taking the first.
 
         Each env is stepped by one thread, alone and in order, so the results do not depend on the threads."""
-        if self._pool is None:
+        threads = min(self.num_threads, count // _ENVS_PER_THREAD)
+        if self._pool is None or threads < 2:
             run(0, count)
             return
-        bounds = np.linspace(0, count, self.num_threads + 1).round().astype(int)
+        bounds = np.linspace(0, count, threads + 1).round().astype(int)
         futures = [self._pool.submit(run, lo, hi) for lo, hi in itertools.pairwise(bounds[1:])]
         run(bounds[0], bounds[1])
         for f in futures:
@@ -525,13 +541,18 @@ class BatchEnv:
     gymnasium's ``env.step`` per env. ``num_threads > 1`` steps the envs' physics on that many
     threads of this process (in each worker, with workers): MuJoCo releases the GIL in mj_step,
     and each env is stepped by one thread, alone and in order, so results do not depend on it.
+    By default it is the CPUs this process may use, shared among the workers. The threads take
+    turns with torch's on the same cores: a script that steps them between policy forwards sets
+    ``OMP_WAIT_POLICY=PASSIVE`` before importing torch, else a libgomp thread spins on a core
+    after each torch operation while a physics thread waits for it (grpo_dt.py's header).
     """
 
-    def __init__(self, name: str, n: int, num_workers: int = 0, num_threads: int = 1):
+    def __init__(self, name: str, n: int, num_workers: int = 0, num_threads: int | None = None):
         spec = get_spec(name)
         self.name, self.n, self.obs_dim, self.act_dim = name, n, spec.obs_dim, spec.act_dim
         self.alive = np.zeros(n, dtype=bool)
         self.num_workers = num_workers
+        num_threads = default_physics_threads(num_workers) if num_threads is None else num_threads
         self.num_threads = num_threads
         assert num_threads >= 1, f"num_threads={num_threads} must be at least 1"
         if num_workers == 0:
