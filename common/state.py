@@ -243,9 +243,9 @@ def snapshot_from_array(row: np.ndarray) -> Snapshot:
 # row is bitwise what the environment's own ``step`` returns (tests/test_batch_step.py compares
 # them step by step). Adroit and AntMaze keep gymnasium's per-environment step.
 
-_ENVS_PER_THREAD = 8
-"""A step uses at most count // 8 threads: a thread's hand-off costs tens of microseconds, a Hopper env's
-physics step about 100, so fewer envs than this are stepped faster by one thread."""
+_ENVS_PER_THREAD = 2
+"""A step uses at most count // 2 threads: one env alone on a thread would cost its hand-off (tens of
+microseconds) for no overlap."""
 
 
 def default_physics_threads(num_workers: int = 0) -> int:
