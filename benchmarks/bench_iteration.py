@@ -54,11 +54,30 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional
 
-import numpy as np
-import torch
-import tyro
-
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CALLER_ENV = dict(os.environ)
+"""The environment this benchmark was started with: the baseline child and the scripts get it unchanged."""
+
+
+def code_root_from_argv(argv: list[str]) -> str:
+    for i, a in enumerate(argv):
+        if a.startswith("--code-root="):
+            return os.path.abspath(a.split("=", 1)[1])
+        if a == "--code-root" and i + 1 < len(argv):
+            return os.path.abspath(argv[i + 1])
+    return HERE
+
+
+# The tree under test decides libgomp's wait policy the way its scripts do (grpo_dt.py sets
+# OMP_WAIT_POLICY=PASSIVE before importing torch, unless the environment has one). This process imports that
+# tree's functions after its own `import torch`, so it applies the same rule first, before torch loads libgomp.
+with open(os.path.join(code_root_from_argv(sys.argv), "grpo_dt.py")) as _f:
+    if 'os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")' in _f.read():
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
 
 
 @dataclass
@@ -414,7 +433,7 @@ def grpo_phases(g, model, pre, args, paper_model=None):
 def run_script(root, script, flags, tmp, name):
     """A script's own iteration, its metrics' time/* keys of the last row and its stdout."""
     run_dir = os.path.join(tmp, name)
-    env = {**os.environ, "PUREDT_CACHE_DIR": os.path.join(tmp, "cache")}
+    env = {**CALLER_ENV, "PUREDT_CACHE_DIR": os.path.join(tmp, "cache")}  # the script applies its own policy
     out = subprocess.run([sys.executable, os.path.join(root, script), *flags, "--run-dir", run_dir, "--no-cuda"],
                          capture_output=True, text=True, cwd=root, env=env)  # fmt: skip
     if out.returncode != 0:
@@ -467,6 +486,7 @@ def measure(args) -> dict:
     t0 = time.perf_counter()
     phases, info = grpo_phases(g, model, pre, args, paper)
     result = {"root": root, "torch_threads": torch.get_num_threads(), "model": f"{cfg.hidden_size}x{cfg.n_layer}",
+              "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(libgomp default)"),
               "grpo": phases, "info": info, "grpo_wall_s": time.perf_counter() - t0}  # fmt: skip
     if args.other_scripts:
         result["scripts"] = other_scripts(root, args)
@@ -497,7 +517,9 @@ def print_report(results: dict[str, dict]) -> None:
     print(
         f"\nGRPO-DT iteration at the hopper preset, model {r0['model']}, torch threads {r0['torch_threads']}; "
         f"policy: eval score {info['eval_score']:.1f}, eval episode length {info['eval_length']:.0f}, "
-        f"full-rollout length {info['full_length']:.0f}, sub-trajectory env steps {info['sub_env_steps']}\n"
+        f"full-rollout length {info['full_length']:.0f}, sub-trajectory env steps {info['sub_env_steps']}; "
+        "OMP_WAIT_POLICY: " + ", ".join(f"{n} {r.get('omp_wait_policy', '(libgomp default)')}" for n, r in results.items())
+        + "\n"
     )
     print(head)
     print(sep)
@@ -564,7 +586,7 @@ if __name__ == "__main__":
                     continue
                 kept.append(a)
             subprocess.run([sys.executable, os.path.abspath(__file__), *kept, "--code-root", args.baseline_root,
-                            "--json-out", path], check=True)  # fmt: skip
+                            "--json-out", path], check=True, env=CALLER_ENV)  # fmt: skip
             with open(path) as f:
                 results["before"] = json.load(f)
     results["after" if args.baseline_root else "this tree"] = measure(args)
