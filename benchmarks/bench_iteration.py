@@ -518,7 +518,8 @@ def print_report(results: dict[str, dict]) -> None:
         f"\nGRPO-DT iteration at the hopper preset, model {r0['model']}, torch threads {r0['torch_threads']}; "
         f"policy: eval score {info['eval_score']:.1f}, eval episode length {info['eval_length']:.0f}, "
         f"full-rollout length {info['full_length']:.0f}, sub-trajectory env steps {info['sub_env_steps']}; "
-        "OMP_WAIT_POLICY: " + ", ".join(f"{n} {r.get('omp_wait_policy', '(libgomp default)')}" for n, r in results.items())
+        "OMP_WAIT_POLICY: "
+        + ", ".join(f"{n} {r.get('omp_wait_policy', '(libgomp default)')}" for n, r in results.items())
         + "\n"
     )
     print(head)
