@@ -1,5 +1,6 @@
-"""python -m repro run|report|list: every table and figure of the paper as one command.
+"""python -m repro run|report|list|main-job: every table and figure of the paper as one command.
 
+python -m repro main-job                                # README's main job (--dry-run: print its command)
 python -m repro run results --scale cpu                 # Table 1's runs on this machine
 python -m repro run results --dry-run                   # the commands, nothing started
 python -m repro run ablation --launcher slurm --slurm-partition gpu --gpus-per-run 1
@@ -10,13 +11,14 @@ python -m repro report results --scale cpu              # runs/repro/cpu/report/
 from __future__ import annotations
 
 import os
+import shlex
 import sys
 from dataclasses import dataclass
 from typing import Literal, Optional
 
 import tyro
 
-from repro.plan import PlanError, build_plan, missing_data_paths
+from repro.plan import REPO, PlanError, build_plan, main_job_command, main_job_flags, missing_data_paths
 from repro.registry import ARTEFACTS, SCALES
 
 ArtefactName = Literal[tuple(ARTEFACTS)]  # type: ignore[valid-type]
@@ -93,6 +95,27 @@ class ListArgs:
     """List the artefacts, their panels, datasets and methods."""
 
 
+@dataclass
+class MainJobArgs:
+    """README's main job: grpo_dt.py on generated hopper-random data at the cpu scale (repro/registry.py),
+    pretraining its small DT first (cached); prints the command, then runs it in this process."""
+
+    seed: Optional[int] = None
+    """the run's --seed (default: grpo_dt.py's, 1)"""
+    dry_run: bool = False
+    """print the command, start nothing"""
+
+
+def cmd_main_job(args: MainJobArgs) -> int:
+    print(main_job_command(args.seed), flush=True)
+    if args.dry_run:
+        return 0
+    grpo, pretrain = main_job_flags(args.seed)
+    script = os.path.join(REPO, "grpo_dt.py")
+    # the script replaces this process: its output, Ctrl-C, exit status and run directory are a direct run's
+    os.execv(sys.executable, [sys.executable, script, *grpo[:2], f"--pretrain-flags={shlex.join(pretrain)}", *grpo[2:]])
+
+
 def cmd_run(args: RunArgs) -> int:
     from repro.execute import run_state
     from repro.launch import LaunchOptions, launch
@@ -155,9 +178,13 @@ def cmd_list(_: ListArgs) -> int:
 
 def main(argv=None) -> int:
     args = tyro.extras.subcommand_cli_from_dict(
-        {"run": RunArgs, "report": ReportArgs, "list": ListArgs}, args=argv, prog="python -m repro"
+        {"run": RunArgs, "report": ReportArgs, "list": ListArgs, "main-job": MainJobArgs},
+        args=argv,
+        prog="python -m repro",
     )
     try:
+        if isinstance(args, MainJobArgs):
+            return cmd_main_job(args)
         if isinstance(args, RunArgs):
             return cmd_run(args)
         if isinstance(args, ReportArgs):

@@ -1,5 +1,5 @@
 #!/bin/bash
-# The CPU study of issue 13 (docs/results.md): one seed of everything at a time, so that a partial study
+# The CPU study (docs/results.md): one seed of everything at a time, so that a partial study
 # covers every method. Resumable: rerun it; finished runs are skipped, interrupted ones continue from their
 # checkpoint. About 4.5 hours on 2 cores (measured 4 h 20 min, docs/results.md); run it in the background:
 #   nohup repro/cpu_study.sh >> runs/repro/study.log 2>&1 &

@@ -12,11 +12,12 @@ import importlib.util
 import os
 import shlex
 import sys
+from collections import Counter
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Optional
 
-from repro.registry import ARTEFACTS, DATA_SCRIPTS, METHODS, PENDING, SCALES, Artefact, Scale
+from repro.registry import ARTEFACTS, DATA_SCRIPTS, MAIN_JOB_DATASET, METHODS, PENDING, SCALES, Artefact, Scale
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -118,15 +119,16 @@ def script_fields(script: str, repo: str = REPO) -> frozenset:
 
 
 def missing_reason(script: str, flags, repo: str = REPO) -> Optional[str]:
-    """Why a command cannot run in this tree yet (a PENDING script or flag that is absent), or None."""
+    """Why a command cannot run in this tree yet (a PENDING flag its script does not have), or None."""
     if not os.path.exists(os.path.join(repo, script)):
-        return f"{script} is not in this tree: {PENDING.get(script, 'not registered as pending')}"
+        return f"{script} is not in this tree"
     pending = [f for f in parse_flags(flags) if (script, f) in PENDING]
     if pending:
         have = script_fields(script, repo)
-        for flag in pending:
-            if flag not in have and "--no-" + flag[2:] not in have:
-                return f"{script} has no {flag} yet: {PENDING[(script, flag)]}"
+        absent = [f for f in pending if f not in have and "--no-" + f[2:] not in have]
+        if absent:
+            why = "; ".join(dict.fromkeys(PENDING[(script, f)] for f in absent))  # each reason once, in order
+            return f"{script} has no {', '.join(absent)} yet: {why}"
     return None
 
 
@@ -154,6 +156,29 @@ def missing_data_paths(plan: "Plan") -> list[str]:
             what = "is a directory, not a dataset file" if os.path.isdir(full) else "does not exist"
             lines.append(f"data file {path} {what}: {len(keys)} run(s) read it with --dataset-path, e.g. {keys[0]}")
     return lines
+
+
+def main_job_flags(seed: Optional[int] = None) -> tuple[list[str], list[str]]:
+    """README's main job as (grpo_dt.py's flags without --pretrain-flags, the flags of its --pretrain-flags): the cpu
+    scale's GRPO-DT run on MAIN_JOB_DATASET, pretraining on demand with the cpu scale's pretraining and data flags,
+    --no-cuda dropped from both. ``seed`` adds --seed (default: grpo_dt.py's own, 1)."""
+    cpu = SCALES["cpu"]
+    pretrain = merge_flags(cpu.flags["pretrain_dt.py"], cpu.datasets[MAIN_JOB_DATASET])
+    grpo = merge_flags(
+        ["--env-id", MAIN_JOB_DATASET], cpu.flags["grpo_dt.py"], [] if seed is None else ["--seed", str(seed)]
+    )
+    return [t for t in grpo if t != "--no-cuda"], [t for t in pretrain if t != "--no-cuda"]
+
+
+def main_job_command(seed: Optional[int] = None) -> str:
+    """README's main job as a user types it at the repository root (``python -m repro main-job --dry-run``)."""
+    grpo, pretrain = main_job_flags(seed)
+    env_id, rest = grpo[:2], grpo[2:]
+    return (
+        shlex.join(["python", "grpo_dt.py", *env_id])
+        + f' --pretrain-flags="{shlex.join(pretrain)}" '
+        + shlex.join(rest)
+    )
 
 
 @dataclass
@@ -221,6 +246,7 @@ def build_plan(
 
     runs: dict[str, Run] = {}
     skipped: dict[str, str] = {}
+    waits_for: dict[str, str] = {}  # run key -> the missing flag's reason it waits for, directly or through `after`
     pretrain_seed = sc.pretrain_seed  # None: each seed's runs start from the pretraining of that seed
 
     def add(method: str, dataset: str, seed: int) -> str:
@@ -247,8 +273,11 @@ def build_plan(
                         python, env, after, identity)  # fmt: skip
         if check_tree:
             reason = missing_reason(m.script, argv, repo)
-            if reason is None and after in skipped:
+            if reason is not None:
+                waits_for[key] = reason
+            elif after in skipped:
                 reason = f"starts from {after}, which cannot run: {skipped[after]}"
+                waits_for[key] = waits_for[after]
             if reason is not None:
                 skipped[key] = reason
         return key
@@ -260,6 +289,7 @@ def build_plan(
                 shared = pretrain_seed is not None and METHODS[method].script == "pretrain_dt.py"
                 for seed in [pretrain_seed] if shared else range(sc.first_seed, sc.first_seed + n_seeds):
                     add(method, dataset, seed)
-    reasons = sorted({r for r in skipped.values() if not r.startswith("starts from")})
-    left_out += [f"{sum(1 for r in skipped.values() if reason in r)} runs wait for: {reason}" for reason in reasons]
+    # counted by the exact reason: "grpo_dt.py has no ..." is also a substring of "q_grpo_dt.py has no ..."
+    waiting = Counter(waits_for.values())
+    left_out += [f"{waiting[reason]} runs wait for: {reason}" for reason in sorted(waiting)]
     return Plan(artefact, art, scale, list(runs.values()), panels, left_out, skipped)

@@ -76,21 +76,15 @@ METHODS: dict[str, Method] = {
     "grpo_dt_gm": Method("grpo_dt.py", ("--ratio", "geometric"), "with geometric mean", "dt"),
     **{f"grpo_dt_ltraj{v}": Method("grpo_dt.py", ("--l-traj", str(v)), f"L_traj = {v}", "dt") for v in L_TRAJ_SWEEP},
     **{f"grpo_dt_leval{v}": Method("grpo_dt.py", ("--l-eval", str(v)), f"L_eval = {v}", "dt") for v in L_EVAL_SWEEP},
-    # The CPU study's sweeps (issue 13): L_traj in {3, 15, 50} and L_eval in {10, 100, 400}; the middle
+    # The CPU study's sweeps (docs/results.md): L_traj in {3, 15, 50} and L_eval in {10, 100, 400}; the middle
     # values are the cpu scale's GRPO-DT run itself (preset L_traj 15, --l-eval 100), so only the ends are new
     **{f"grpo_dt_ltraj{v}": Method("grpo_dt.py", ("--l-traj", str(v)), f"L_traj = {v}", "dt") for v in (3, 50)},
     "grpo_dt_leval10": Method("grpo_dt.py", ("--l-eval", "10"), "L_eval = 10", "dt"),
 }
 
-# Scripts and flags that other helpers are adding now: a registered command that needs one of
-# them is skipped (by the runner and by the parse test) with this reason until it is in the tree.
-PENDING = {
-    "iql.py": "issue 10 (iql.py, being written)",
-    ("pretrain_dt.py", "--backbone"): "issue 11 (Reinformer backbone, being added)",
-    ("grpo_dt.py", "--backbone"): "issue 11 (Reinformer backbone, being added)",
-    ("iql.py", "--dataset-path"): "issue 10 (iql.py reads the data itself)",
-    ("iql.py", "--generated-steps"): "issue 10 (iql.py reads the data itself)",
-}
+# Flags a registered command needs that its script does not have yet (the cpu-paper scale's, filled in where that
+# scale is defined below): such a run waits, listed by the dry run and not started, until the flag is in the tree.
+PENDING: dict[tuple[str, str], str] = {}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -191,13 +185,13 @@ ARTEFACTS: dict[str, Artefact] = {
 }
 
 
-# The CPU-scale study (issue 13): the paper's comparisons on the two Hopper datasets that exist offline,
+# The CPU-scale study (docs/results.md): the paper's comparisons on the two Hopper datasets that exist offline,
 # the generated random stand-in and the SAC-collected data as hopper-medium (scale "cpu" maps them).
 STUDY_DATASETS = ("hopper-random-v2", "hopper-medium-v2")
 SAC = ("hopper-medium-v2",)  # the SAC data stands in for hopper-medium at the cpu scale
 STUDY_METHODS = ("dt", "iql", "odt", "odt_td3", "ppo_dt", "grpo_dt", "q_grpo_dt")
 ARTEFACTS["study"] = Artefact(
-    "issue 13: Table 1 and Fig. exp_main at CPU scale",
+    "Table 1 and Fig. exp_main at CPU scale",
     "curves",
     "Every method on the offline Hopper datasets (CPU scale)",
     (Panel("main", "all methods", STUDY_DATASETS, STUDY_METHODS),),
@@ -210,7 +204,7 @@ ARTEFACTS["study"] = Artefact(
     ),
 )
 ARTEFACTS["study-ablation"] = Artefact(
-    "issue 13: Figs. hindsightrelabel, ablation and additional (c), (d) at CPU scale",
+    "Figs. hindsightrelabel, ablation and additional (c), (d) at CPU scale",
     "curves",
     "GRPO-DT's design choices on the SAC Hopper data (CPU scale)",
     (
@@ -336,6 +330,12 @@ SCALES: dict[str, Scale] = {
         substitutes={"walker2d-medium-v2": "walker2d-random-v2", "door-human-v1": "hopper-random-v2"},
     ),
 }
+
+# README's main job (`python -m repro main-job`; `--dry-run` prints it): grpo_dt.py on this dataset with the cpu
+# scale's GRPO-DT flags, pretraining its DT on demand (--pretrain-flags) with the cpu scale's pretraining and data
+# flags. Built from the scale, so the job, the cpu study and the docs cannot drift apart; without --no-cuda, so that
+# it uses a GPU where there is one.
+MAIN_JOB_DATASET = "hopper-random-v2"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -36,7 +36,7 @@ from repro.registry import ADROIT, ANTMAZE, METHODS, MUJOCO, SCALES
 METRIC = "eval/normalized_score"
 DATA_SEED = 1  # a generated stand-in depends on the seed; the table shows seed 1's, the DT seed-1 run's data
 GENERATED_STEPS = "1000000"  # the scripts' default --generated-steps
-FINAL_EVALS = 3  # issue 13: "final = mean of the last 3 evaluations"
+FINAL_EVALS = 3  # a run's final score: the mean of its last 3 evaluations (less noisy than the last one alone)
 DIAG_ITERS = 10  # the diagnostics table averages each run's last 10 iterations
 # (column, metric keys that fill it, first found): what explains a score that does not follow the paper
 DIAGNOSTICS = (

@@ -8,6 +8,7 @@ import csv
 import dataclasses
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -195,6 +196,59 @@ def test_a_methods_flag_wins_over_the_scales():
         argv = runs[f"grpo_dt_leval{v}"].argv
         assert argv.count("--l-eval") == 1 and argv[argv.index("--l-eval") + 1] == str(v)
     assert merge_flags(["--a", "1", "--b"], ["--a", "2"]) == ["--b", "--a", "2"]
+
+
+def test_pending_holds_only_flags_their_scripts_lack():
+    """A flag registered as pending that its script has since gained would let a run wait for nothing."""
+    assert registry.PENDING
+    for script, flag in registry.PENDING:
+        have = script_fields(script)
+        assert flag not in have and "--no-" + flag[2:] not in have, (script, flag)
+
+
+def test_waiting_runs_are_counted_once_under_their_exact_reason():
+    # "grpo_dt.py has no ..." is a substring of "q_grpo_dt.py has no ...": a substring count gave GRPO-DT 21 runs
+    plan = build_plan("study-paper", "cpu-paper")
+    counts = {}
+    for line in plan.left_out:
+        if " runs wait for: " in line:
+            n, reason = line.split(" runs wait for: ")
+            counts[reason.split()[0]] = int(n)
+    assert sum(counts.values()) == len(plan.skipped) > 0
+    by_script = {r.key: r.script for r in plan.runs}
+    for script, n in counts.items():
+        assert n == sum(by_script[k] == script for k in plan.skipped), script
+    assert counts["grpo_dt.py"] == 15 and counts["q_grpo_dt.py"] == 6  # 5 GRPO-DT methods x 3 seeds, in 2 panels
+
+
+def test_main_job_is_the_cpu_scales_grpo_dt_run_pretraining_its_own_dt(monkeypatch, capsys):
+    """README's main job is built from the cpu scale: its GRPO-DT and pretraining arguments are the cpu study's
+    hopper-random seed-1 runs' (bar the run directory and --no-cuda), and what it runs is what it prints."""
+    from repro import cli
+    from repro.plan import main_job_command, main_job_flags
+
+    runs = {r.method: r for r in build_plan("study", "cpu", ["hopper-random-v2"], ["dt", "grpo_dt"], seeds=1).runs}
+    grpo, pretrain = main_job_flags()
+    job = vars(tyro.cli(load_script("grpo_dt.py").Args, args=grpo))
+    cpu = vars(parsed(runs["grpo_dt"]))
+    differ = {k for k in job if job[k] != cpu[k]}
+    assert differ <= {"run_dir", "pretrained_path", "resume", "cuda"} and job["pretrained_path"] is None
+    dt_job = vars(tyro.cli(load_script("pretrain_dt.py").Args, args=["--env-id", job["env_id"], "--seed",
+                                                                     str(job["seed"]), *pretrain]))  # fmt: skip
+    dt_cpu = vars(parsed(runs["dt"]))
+    assert {k for k in dt_job if dt_job[k] != dt_cpu[k]} <= {"run_dir", "resume", "cuda"}
+    assert "--no-cuda" not in grpo + pretrain  # a GPU where there is one
+
+    started = []
+    monkeypatch.setattr(os, "execv", lambda exe, argv: started.append(argv))
+    assert cli.main(["main-job", "--dry-run"]) == 0 and not started
+    printed = capsys.readouterr().out.strip()
+    assert printed == main_job_command()
+    cli.main(["main-job", "--seed", "101"])
+    argv = started[0]
+    assert argv[:2] == [sys.executable, os.path.join(REPO, "grpo_dt.py")]
+    assert ["python", "grpo_dt.py", *argv[2:]] == shlex.split(capsys.readouterr().out.strip())
+    assert argv[argv.index("--seed") + 1] == "101"
 
 
 def test_cpu_scale_runs_only_data_it_has_and_finetuning_starts_from_the_dt_run():
