@@ -2,7 +2,7 @@
 
 Plain behaviour cloning (as CORL's ``any_percent_bc.py``: an MLP actor with a tanh output trained by MSE on the
 dataset's (state, action) pairs, states normalised by the dataset's mean and std): 2 hidden layers of 256 ReLU
-units, Adam lr 1e-3, batch 256 (issue 8, section 1). It is evaluated exactly as pretrain_dt.py evaluates a DT:
+units, Adam lr 1e-3, batch 256. It is evaluated exactly as pretrain_dt.py evaluates a DT:
 10 episodes in parallel, deterministic action, evaluation seeds seed + 10000, D4RL normalised score. Beside the
 score it prints the data's own score and the MSE of the policy's action on the data, so pretraining can be read
 against it: the DT should score at least what BC scores with the same number of gradient steps.

@@ -3,7 +3,7 @@
 Pretraining draws one batch of 256 segments of 20 steps per update; at the paper's model size an update costs
 seconds, so the batch must cost a small fraction of it. The budget is 20 ms per batch on 2 CPU cores (measured
 when the budget was set: about 0.5 ms). This was a timed unit test in tests/test_datasets.py; timings belong
-here (issue 8 section 6), where a slow machine or a busy CI runner cannot fail the suite.
+here, where a slow machine or a busy CI runner cannot fail the suite.
 
     python benchmarks/bench_segment_batches.py                   # 5000 generated Hopper steps, 256 x 20
     python benchmarks/bench_segment_batches.py --batch-size 512 --context 5 --repeats 100

@@ -8,7 +8,7 @@ action when every RTG token of a segment is set to the lowest and then to the hi
     python benchmarks/rtg_sweep.py --checkpoint runs/x/checkpoint.pt \
         --dataset-path ../shared/data/hopper_sac_low-v5.hdf5 --targets 1800 3600 7200 --contexts 20 1
 
-This is a measurement for docs/pretrain_dt.md (issue 8, section 1), not a test.
+This is a measurement for docs/pretrain_dt.md (does the pretrained DT follow its target return?), not a test.
 """
 
 from __future__ import annotations

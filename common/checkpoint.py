@@ -5,7 +5,7 @@ Kept apart from ``common/model.py`` so the model file knows only torch: this mod
 that knows about checkpoint files. It imports only ``common/model.py``; the pretraining cache, which
 runs pretrain_dt.py and knows about datasets, is ``common/pretrain_cache.py``.
 
-No NaN is ever saved (issue 9): every script calls ``check_finite`` on its losses and gradient
+No NaN is ever saved: every script calls ``check_finite`` on its losses and gradient
 norms before each optimizer step, on its networks after each iteration's updates and on its
 evaluation returns; a non-finite value ends the run with one line naming the quantity and where,
 before the next save, so the last checkpoint on disk stays the last good one. ``save_checkpoint``

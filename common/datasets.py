@@ -9,7 +9,7 @@ A trajectory is a plain dict of numpy arrays, one row per environment step:
     next_observations  [T, obs_dim] float32  optional: where the file has them (D4RL MuJoCo, Minari, generated)
     qpos, qvel         [T, nq], [T, nv] float64  optional: the simulator state before each step (``infos/qpos``)
 
-``load_trajectories(name)`` finds the data for a D4RL dataset name (REFERENCE.md section 3), in this order:
+``load_trajectories(name)`` finds the data for a D4RL dataset name (D4RL's file names and HDF5 layout), in this order:
 
 1. ``--dataset-path FILE``: a D4RL HDF5 file given explicitly;
 2. D4RL's own cache, ``$D4RL_DATASET_DIR/<file name>`` (default ``~/.d4rl/datasets``), where ``d4rl`` and
@@ -46,7 +46,7 @@ from common.download import d4rl_url, download_file
 from common.envs import ANTMAZE_D4RL_XY_OFFSET, DatasetError, DatasetSpec, get_spec, make_env, puredt_cache_root
 from common.model import ACTION_CLAMP
 
-# REFERENCE.md section 2: ODT normalises states with the dataset's mean and std + 1e-6.
+# ODT (facebookresearch/online-dt, data loading in main.py) normalises states with the dataset's mean and std + 1e-6.
 STATE_STD_EPS = 1e-6
 # D4RL's observations for ant hold 27 numbers and then 84 contact forces; our Ant-v5 leaves the forces out.
 D4RL_ANT_OBS_DIM = 111

@@ -3,7 +3,7 @@
 D4RL's own environments (hopper-medium-v2, ...) need mujoco-py, which does not install on a
 current Python. We therefore run each dataset on the gymnasium / gymnasium-robotics
 environment whose observation layout, action space and episode limit match the D4RL data
-(REFERENCE.md section 3):
+(the layouts of D4RL's HDF5 files and of gymnasium-robotics 1.4's environments):
 
 - MuJoCo: Hopper-v5 (obs 11), Walker2d-v5 (17), Ant-v5 without contact forces (27; D4RL's ant
   observation is 111 = these 27 + 84 contact forces, the loader keeps the first 27).
@@ -27,13 +27,14 @@ import numpy as np
 
 with contextlib.redirect_stderr(io.StringIO()):
     # gymnasium-robotics 1.4.2 prints on import that the Adroit dense rewards changed in 1.2.1
-    # (a sign fix, upstream PR 220). It concerns reproducing older releases (REFERENCE.md section 3),
+    # (a sign fix, gymnasium-robotics PR 220). It concerns reproducing older releases only,
     # so it is kept out of every run's output.
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
 
-# D4RL's umaze with rows along -y as gymnasium-robotics lays them (REFERENCE.md section 3).
+# D4RL's umaze (rows along +y, origin at the start cell) with its rows reversed: gymnasium-robotics lays rows
+# along -y, centred on the maze.
 ANTMAZE_UMAZE_MAP = [
     [1, 1, 1, 1, 1],
     [1, "g", 0, 0, 1],

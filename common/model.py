@@ -1,6 +1,6 @@
 """The Decision Transformer used by every PureDT script, and its tanh-squashed Gaussian policy.
 
-Architecture (paper Table "common hyperparameters"; ODT, Zheng et al. 2022; REFERENCE.md section 2):
+Architecture (paper Table "common hyperparameters"; ODT, Zheng et al. 2022, facebookresearch/online-dt):
 
 - A trajectory window of the last K steps becomes 3K tokens, interleaved (R_1, s_1, a_1, ..., R_K, s_K, a_K).
   Each kind of token has its own Linear embedding; one LayerNorm follows. No positional embedding
@@ -166,7 +166,7 @@ class DecisionTransformer(nn.Module):
         # outside the HF GPT-2 model, so they keep PyTorch's default init (weight and bias uniform in
         # +-1/sqrt(fan_in)); only the transformer gets GPT-2's N(0, 0.02) and zero biases. The non-zero bias is what
         # lets LayerNorm(W x + b) see the magnitude of x: LayerNorm(W r) is the same vector for every r > 0, and
-        # LayerNorm(W s) the same for s and 2s (issue 8, section 1).
+        # LayerNorm(W s) the same for s and 2s (docs/pretrain_dt.md, implementation details: initialisation).
         for embedding in (self.embed_return, self.embed_state, self.embed_action):
             embedding.reset_parameters()
 
@@ -495,7 +495,7 @@ class ContextWindow:
             return tanh_gaussian_mean_action(mu), None, mu, log_std
         action, _ = tanh_gaussian_sample(mu, log_std, generator=generator)
         # The log-prob of the action as it is stored (float32, clamped before atanh), by the same function
-        # an update uses: the sample's own pre-tanh log-prob differs from it once |mu| > ~6 (issue 8).
+        # an update uses: the sample's own pre-tanh log-prob differs from it once |mu| > ~6 (docs/grpo_dt.md).
         return action, tanh_gaussian_log_prob(mu, log_std, action), mu, log_std
 
 

@@ -1,4 +1,4 @@
-"""Arguments are validated once presets are resolved, before any work (issue 9, section 5).
+"""Arguments are validated once presets are resolved, before any work.
 
 Each nonsense value is one line naming its flag; a script given one exits non-zero with that line
 and writes nothing (no run directory, no generated data, no pretraining in the cache). Before this,

@@ -497,7 +497,7 @@ def test_segment_batch_on_generated_hopper(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Validation (issue 9 section 2): every source, before anything trains; the key and the first bad row named
+# Validation: every source, before anything trains; the key and the first bad row named
 # ---------------------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "key, row, value, message",

@@ -1,4 +1,4 @@
-"""Every script end to end on AntMaze and on Adroit, tiny (issue 9, section 1).
+"""Every script end to end on AntMaze and on Adroit, tiny.
 
 The other smoke tests run Hopper. AntMaze was unusable (``BatchEnv`` failed on a never-reset env at the first
 evaluation, after pretraining and before any checkpoint), so each script runs here on ``antmaze-umaze-v2`` and on

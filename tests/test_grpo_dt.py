@@ -351,7 +351,7 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
     assert all(r["env_steps"] > 0 for r in full[1:]) and full[3]["env_steps"] > full[1]["env_steps"]
     assert "train/ratio_mean" in full[3] and math.isfinite(full[3]["train/kl"])
     assert "iter 3/3" in stdout
-    assert "requires_grad=True to a scalar" not in stderr  # issue 8, section 7: no warning per iteration
+    assert "requires_grad=True to a scalar" not in stderr  # no torch warning printed every iteration
     with open(tmp_path / "full" / "config.json") as f:  # the resolved configuration is logged
         config = json.load(f)
     assert config["l_traj"] == 3 and config["rtg_scale"] == 1e-3 and config["clip_eps"] == 0.2
@@ -414,7 +414,7 @@ def test_hindsight_ablation_rolls_each_sub_trajectory_to_the_episode_end(tiny_ch
     assert relabel[1]["sub/reward_mean"] == pytest.approx(base[1]["sub/reward_mean"])
 
 
-# ---- the loop's pieces with hand values (issue 8, section 6) --------------------------------------
+# ---- the loop's pieces with hand values --------------------------------------------------------
 
 
 def test_sub_trajectory_score_is_a_replay_of_l_traj_sampled_and_l_eval_mean_steps():

@@ -259,7 +259,7 @@ def run_ppo(extra, run_dir):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # tiny matmuls: threads only contend on a shared CPU
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
-    assert "requires_grad=True to a scalar" not in out.stderr  # issue 8, section 7: no warning per iteration
+    assert "requires_grad=True to a scalar" not in out.stderr  # no torch warning printed every iteration
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         return [json.loads(r) for r in f], out.stdout
 
@@ -296,7 +296,7 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
             assert torch.equal(ck[state][key], resumed_ck[state][key]), (state, key)
 
 
-# ---- issue 8: ratios exactly 1 before an update, bounded ratios, the update step with hand values ----------
+# ---- ratios exactly 1 before an update, bounded ratios, the update step with hand values -----------------
 
 
 def saturated_model(state_dim, act_dim, seed=0, positive=False):

@@ -1,4 +1,4 @@
-"""The pretraining cache cannot serve a stale or broken model (issue 9, section 3).
+"""The pretraining cache cannot serve a stale or broken model.
 
 ``common.pretrain_cache.pretrained_checkpoint`` keys its cache by (dataset, seed, flags, the data's identity, the
 pretraining code's hash), splits ``--pretrain-flags`` as a shell would, and never keeps a run that failed or a

@@ -1,4 +1,4 @@
-"""The Reinformer backbone (issue 11): token order, causal visibility, the expectile return loss, the
+"""The Reinformer backbone (Dragon-Zhuang/Reinformer): token order, causal visibility, the expectile return loss, the
 two-pass inference, GRPO-DT on Reinformer rollouts (ratio 1 before an update, the detached return
 head), checkpoints that record the backbone, and tiny end-to-end runs of both scripts with resume."""
 

@@ -1,4 +1,4 @@
-"""Run directories lose nothing and record the truth; --resume is exact (issue 9, sections 4 and 6).
+"""Run directories lose nothing and record the truth; --resume is exact.
 
 Every script goes through ``common.runs.prepare_run_dir`` before any work, so the refusals are
 checked on every script; the exact-resume test runs each script interrupted + resumed against an
