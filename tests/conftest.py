@@ -1,4 +1,4 @@
-"""Fixtures shared by the finetuning scripts' tests."""
+"""Fixtures shared by the end-to-end tests (shared flags and the run helper: tests/helpers.py)."""
 
 import numpy as np
 import pytest
@@ -18,3 +18,9 @@ def tiny_checkpoint(tmp_path):
                     state_std=np.ones(11, np.float32), rtg_scale=1e-3, eval_rtg=3600, eval_context=1,
                     dataset="hopper-random-v2", dataset_source="test", finished=True)  # fmt: skip
     return path
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One PUREDT_CACHE_DIR for a test module (its generated data made once), never the user's."""
+    return tmp_path_factory.mktemp("puredt_cache")

@@ -6,11 +6,10 @@ about ten of these ended in raw tracebacks and others exited 0 doing nothing.
 """
 
 import os
-import subprocess
-import sys
 
 import pytest
 import tyro
+from helpers import HOPPER, run_script, script_env
 
 import grpo_dt
 import odt_td3
@@ -19,7 +18,6 @@ import pretrain_dt
 import q_grpo_dt
 from common.runs import UserError
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODULES = {"grpo_dt": grpo_dt, "ppo_dt": ppo_dt, "q_grpo_dt": q_grpo_dt, "odt_td3": odt_td3, "pretrain_dt": pretrain_dt}
 
 NONSENSE = [
@@ -121,10 +119,8 @@ def test_every_paper_preset_passes(name):
 )  # fmt: skip
 def test_a_script_exits_with_one_line_before_any_work(script, flags, tmp_path):
     """No --pretrained-path: without the check, the finetuning scripts would pretrain first (into the cache)."""
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", "hopper-random-v2", "--run-dir",
-           str(tmp_path / "run"), "--no-cuda", *flags]  # fmt: skip
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+    out = run_script(script, [*HOPPER, "--run-dir", str(tmp_path / "run"), "--no-cuda", *flags],
+                     script_env(tmp_path / "cache"))  # fmt: skip
     assert out.returncode != 0
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {flags[0]} must"), out.stderr[-3000:]

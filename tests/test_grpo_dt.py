@@ -4,20 +4,16 @@ import copy
 import json
 import math
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 import torch_optimizer
+from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, run_script, saturated_model, script_env
 
 import grpo_dt
 from common.model import DecisionTransformer, DTConfig
 from common.state import BatchEnv
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 # ---- advantages and the Delta_r filter (Eq. normalization, appendix) --------------------------
 
@@ -213,24 +209,6 @@ def test_inconsistent_states_ablation_gives_each_member_its_own_point():
     envs.close()
 
 
-def saturated_model(state_dim, act_dim, seed=0, context=1, positive=False):
-    """A policy in the regime NLL pretraining on actions at +-1 reaches: pre-tanh means 6-8, log_std -5.
-
-    The head keeps (scaled-down) weights, so mu still depends on the input as a trained model's does.
-    Signs are random, or all positive (Hopper then stays up for ~20 steps instead of 6-10).
-    """
-    torch.manual_seed(seed)
-    cfg = DTConfig(state_dim, act_dim, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=context)
-    model = DecisionTransformer(cfg).eval()
-    with torch.no_grad():
-        head = model.action_head
-        head.weight.mul_(0.5)
-        sign = torch.ones(act_dim) if positive else torch.where(torch.rand(act_dim) < 0.5, -1.0, 1.0)
-        head.bias[:act_dim] = sign * (6.2 + 1.6 * torch.rand(act_dim))  # |mu| in [6, 8]
-        head.bias[act_dim:] = -30.0  # squashed log_std: -5 + 3.5 (tanh(-30) + 1) = -5
-    return model
-
-
 def saturated_entries(env_id, state_dim, act_dim, l_traj, context=1, positive=False):
     """Sub-trajectories of a saturated policy through grpo_dt's own rollout and storage path."""
     model = saturated_model(state_dim, act_dim, context=context, positive=positive)
@@ -257,7 +235,7 @@ def saturated_cases():
 @pytest.mark.parametrize("case", ["hopper 3 dims x 15 steps", "door 28 dims x 10 steps"])
 @pytest.mark.parametrize("kind", ["sequence", "token", "geometric"])
 def test_ratio_is_one_before_any_update_for_a_saturated_policy(saturated_cases, case, kind):
-    """Issue 8, section 2: the stored log-prob is the update's own, so every ratio is 1 before an update.
+    """The stored log-prob is the update's own, so every ratio is 1 before an update.
 
     On the old code (log-prob of the pre-tanh sample) these ratios were 1e-31 to 1e-4.
     """
@@ -279,7 +257,7 @@ def test_ratio_is_one_before_any_update_for_a_saturated_policy(saturated_cases, 
 
 
 def test_ratio_kind_bound_and_finite_gradients_with_100_nats_of_drift(saturated_cases):
-    """Issue 8, section 3: 28 dims x 10 steps = 280 terms drifting 100 nats; exp(100) overflows float32."""
+    """A saturated policy: 28 dims x 10 steps = 280 terms drifting 100 nats; exp(100) overflows float32."""
     model, entries, _ = saturated_cases["door 28 dims x 10 steps"]
     model = copy.deepcopy(model)
     m = entries["step_mask"]
@@ -332,17 +310,14 @@ def test_fifo_keeps_the_newest():
 # ---- end to end: runs, learns nothing silly, resumes with the same numbers ------------------------
 
 
-SMALL = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4",
-         "--l-traj", "3", "--l-eval", "10", "--n-batch", "8", "--n-updates", "2", "--eval-episodes", "2",
-         "--delta-r", "0.0", "--no-cuda"]  # fmt: skip
+SMALL = [*HOPPER, *TINY["grpo_dt.py"], "--no-cuda"]
 
 
 def run_grpo(extra, run_dir):
-    cmd = [sys.executable, os.path.join(ROOT, "grpo_dt.py"), *SMALL, "--run-dir", str(run_dir), *extra]
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(r) for r in f], out.stdout, out.stderr
+    """(metrics rows, stdout, stderr) of a grpo_dt.py run with the tiny flags, which must succeed."""
+    cache = os.path.join(os.path.dirname(str(run_dir)), "puredt_cache")
+    out = ok(run_script("grpo_dt.py", [*SMALL, "--run-dir", str(run_dir), *extra], script_env(cache)))
+    return metrics_rows(run_dir), out.stdout, out.stderr
 
 
 def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path):

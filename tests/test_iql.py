@@ -4,20 +4,17 @@ import csv
 import json
 import math
 import os
-import subprocess
-import sys
 
+import helpers
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+from helpers import HOPPER, ROOT, metrics_rows, script_env
 
 import iql
 from common.envs import DATASETS
 from common.model import tanh_gaussian_log_prob
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 # ---- the expectile regression of V (Kostrikov et al. 2021, Eq. 5) --------------------------------------------
 
@@ -288,26 +285,16 @@ def test_replay_seeding_relabeling_and_right_aligned_samples():
 
 # ---- end to end: metrics, checkpoint, resume, non-finite numbers ------------------------------------------------
 
-TINY = ["--env-id", "hopper-random-v2", "--generated-steps", "2000", "--batch-size", "8", "--critic-pretrain-steps",
-        "4", "--log-every", "2", "--updates-per-iter", "3", "--eval-episodes", "2", "--min-env-steps", "40",
-        "--replay-size", "50", "--warmup-steps", "10", "--critic-hidden", "16", "--no-cuda"]  # fmt: skip
+TINY = [*HOPPER, *helpers.TINY["iql.py"], "--updates-per-iter", "3", "--no-cuda"]
 
 
 def run_script(extra, run_dir, cache, ok=True):
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, os.path.join(ROOT, "iql.py"), *TINY, "--run-dir", str(run_dir), *extra]
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+    """iql.py with the tiny flags: (metrics rows, stdout) of a run that must succeed, else the finished process."""
+    out = helpers.run_script("iql.py", [*TINY, "--run-dir", str(run_dir), *extra], script_env(cache))
     if not ok:
         return out
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(r) for r in f], out.stdout
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One PUREDT_CACHE_DIR for these runs (the generated dataset is made once), never the real cache."""
-    return tmp_path_factory.mktemp("puredt_cache")
+    helpers.ok(out)
+    return metrics_rows(run_dir), out.stdout
 
 
 def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path, cache):

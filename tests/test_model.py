@@ -209,7 +209,7 @@ def test_activation_is_a_config_field_relu_for_the_baselines():
 
 
 # ---------------------------------------------------------------------------------------------
-# Issue 8, section 1: the DT must see the magnitude of its RTG and state, and every parameter must learn.
+# The DT must see the magnitude of its RTG and state, and every parameter must learn.
 # ---------------------------------------------------------------------------------------------
 def random_updates(model, n_updates, lr, seed=0):
     """n_updates of the scripts' optimiser on a regression of random windows (a loss every parameter feeds)."""

@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from helpers import HOPPER, ROOT, TINY, isolated_env, run_script
 
 import grpo_dt
 import iql
@@ -33,7 +34,6 @@ from common.checkpoint import (
 )
 from common.model import DecisionTransformer, DTConfig
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # A learning rate at which LAMB blows a 2-layer DT up within a few updates. Where it lands depends on the CPU's
 # floating-point path: grad norm inf at the 3rd-4th policy update on one machine, finite garbage (GRPO-DT: KL
 # 1.6e12, entropy -1.8e6; PPO-DT: ratio 6e7) on an AMD EPYC. The NaN tests below inject their NaN instead.
@@ -72,10 +72,7 @@ def save_tiny(path, model):
 
 
 def run(script, args, tmp_path):
-    env = dict(os.environ, PUREDT_CACHE_DIR=str(tmp_path / "cache"), D4RL_DATASET_DIR=str(tmp_path / "d4rl"),
-               MINARI_DATASETS_PATH=str(tmp_path / "minari"), OMP_NUM_THREADS="1")  # fmt: skip
-    return subprocess.run([sys.executable, os.path.join(ROOT, script), *args], capture_output=True, text=True,
-                          cwd=ROOT, env=env)  # fmt: skip
+    return run_script(script, args, isolated_env(tmp_path))
 
 
 def one_error_line(out) -> str:
@@ -163,10 +160,8 @@ def test_dataset_with_nan_rewards_exits_non_zero_and_saves_nothing(tmp_path):
 
 def nan_gradient_run(script, nan_at_clip, args, tmp_path):
     """``run`` with the gradients of the ``nan_at_clip``-th ``clip_grad_norm_`` call set to NaN (one update)."""
-    env = dict(os.environ, PUREDT_CACHE_DIR=str(tmp_path / "cache"), D4RL_DATASET_DIR=str(tmp_path / "d4rl"),
-               MINARI_DATASETS_PATH=str(tmp_path / "minari"), OMP_NUM_THREADS="1")  # fmt: skip
     return subprocess.run([sys.executable, "-c", NAN_GRADIENT_RUNNER, str(nan_at_clip), os.path.join(ROOT, script),
-                           *args], capture_output=True, text=True, cwd=ROOT, env=env)  # fmt: skip
+                           *args], capture_output=True, text=True, cwd=ROOT, env=isolated_env(tmp_path))  # fmt: skip
 
 
 def metrics(run_dir) -> list[dict]:
@@ -178,11 +173,9 @@ def assert_logged_finite(rows):
     assert all(np.isfinite(v) for row in rows for v in row.values() if isinstance(v, float))
 
 
-PPO_TINY = ["--env-id", "hopper-random-v2", "--eval-episodes", "2", "--k-ppo", "2", "--n-batch", "4", "--c-train", "5",
-            "--n-updates", "2", "--value-hidden", "16", "--save-every", "1", "--no-cuda"]  # fmt: skip
-GRPO_TINY = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4",
-             "--l-traj", "3", "--l-eval", "10", "--n-batch", "8", "--n-updates", "1", "--eval-episodes", "2",
-             "--delta-r", "0.0", "--save-every", "1", "--reset-sampling", "uniform", "--no-cuda"]  # fmt: skip
+PPO_TINY = [*HOPPER, *TINY["ppo_dt.py"], "--c-online", "1", "--save-every", "1", "--no-cuda"]  # c_online: the preset
+GRPO_TINY = [*HOPPER, *TINY["grpo_dt.py"], "--n-updates", "1", "--save-every", "1", "--reset-sampling", "uniform",
+             "--no-cuda"]  # fmt: skip
 
 
 def test_ppo_with_a_nan_gradient_stops_before_the_step_with_one_line_and_keeps_the_last_checkpoint(tmp_path):

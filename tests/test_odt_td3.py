@@ -1,23 +1,18 @@
 """ODT+TD3 / ODT (odt_td3.py): the pieces with values that can fail, and resumable end-to-end runs."""
 
 import copy
-import json
 import os
-import subprocess
-import sys
 
+import helpers
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+from helpers import HOPPER, ROOT, metrics_rows, ok, script_env
 
 import odt_td3
-from common.checkpoint import save_checkpoint
 from common.envs import DATASETS
 from common.model import DecisionTransformer, DTConfig
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 # ---- hindsight return relabeling (ODT; paper section 3.1) -------------------------------------
 
@@ -428,25 +423,13 @@ def test_sampling_is_length_proportional_and_right_aligned():
 
 # ---- end to end: both modes, metrics rows, resume ------------------------------------------------
 
-TINY = ["--env-id", "hopper-random-v2", "--generated-steps", "2000", "--hidden-size", "16", "--n-layer", "1",
-        "--n-head", "1", "--batch-size", "8", "--context", "5", "--pretrain-updates", "4", "--log-every", "2",
-        "--actor-steps", "2", "--eval-episodes", "2", "--min-env-steps", "40",
-        "--replay-size", "50", "--warmup-steps", "10", "--no-cuda"]  # fmt: skip
+TINY = [*HOPPER, *helpers.TINY["odt_td3.py"], "--no-cuda"]
 
 
 def run_script(extra, run_dir, cache):
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, os.path.join(ROOT, "odt_td3.py"), *TINY, "--run-dir", str(run_dir), *extra]
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(r) for r in f], out.stdout
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One PUREDT_CACHE_DIR for these runs (the generated dataset is made once), never the real cache."""
-    return tmp_path_factory.mktemp("puredt_cache")
+    """(metrics rows, stdout) of an odt_td3.py run with the tiny flags, which must succeed."""
+    out = ok(helpers.run_script("odt_td3.py", [*TINY, "--run-dir", str(run_dir), *extra], script_env(cache)))
+    return metrics_rows(run_dir), out.stdout
 
 
 def test_odt_mode_end_to_end(tmp_path, cache):
@@ -482,18 +465,12 @@ def test_odt_td3_end_to_end_and_resume_gives_the_same_numbers(tmp_path, cache):
             assert a["train/critic_loss"] == pytest.approx(b["train/critic_loss"], rel=1e-4)
 
 
-def test_odt_mode_finetunes_a_pretrain_dt_checkpoint(tmp_path, cache):
-    torch.manual_seed(0)
-    cfg = DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.1, max_length=5, init_temperature=0.1)
-    path = str(tmp_path / "pre.pt")
-    save_checkpoint(path, DecisionTransformer(cfg), state_mean=np.zeros(11, np.float32),
-                    state_std=np.ones(11, np.float32), rtg_scale=1e-3, eval_rtg=3600, eval_context=1,
-                    dataset="hopper-random-v2", dataset_source="test", finished=True)  # fmt: skip
+def test_odt_mode_finetunes_a_pretrain_dt_checkpoint(tiny_checkpoint, tmp_path, cache):
+    path = tiny_checkpoint
     # pretrain_dt.py's checkpoints use the paper's SiLU; ODT's GPT-2 uses ReLU: a one-line error unless asked for
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, os.path.join(ROOT, "odt_td3.py"), *TINY, "--run-dir", str(tmp_path / "refused"),
-           "--mode", "odt", "--iterations", "1", "--pretrained-path", path]  # fmt: skip
-    refused = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+    flags = [*TINY, "--run-dir", str(tmp_path / "refused"), "--mode", "odt", "--iterations", "1"]
+    flags += ["--pretrained-path", path]
+    refused = helpers.run_script("odt_td3.py", flags, script_env(cache))
     assert refused.returncode != 0 and "--activation silu" in refused.stderr and "Traceback" not in refused.stderr
     rows, stdout = run_script(["--mode", "odt", "--iterations", "1", "--pretrained-path", path, "--activation", "silu"],
                               tmp_path / "ft", cache)  # fmt: skip

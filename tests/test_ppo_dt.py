@@ -5,18 +5,16 @@ import csv
 import json
 import math
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 import torch_optimizer
+from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, run_script, saturated_model, script_env
 
 import ppo_dt
 from common.model import DecisionTransformer, DTConfig
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 torch.set_num_threads(1)  # tiny models: on a shared 2-core CPU extra threads only contend
 
 
@@ -250,18 +248,15 @@ def test_gather_batch_pads_short_sub_trajectories():
 # ---- end to end: runs, resumes with the same numbers ---------------------------------------------------
 
 
-SMALL = ["--env-id", "hopper-random-v2", "--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2",
-         "--eval-episodes", "2", "--value-hidden", "16", "--c-online", "2", "--no-cuda"]  # fmt: skip
+SMALL = [*HOPPER, *TINY["ppo_dt.py"], "--no-cuda"]
 
 
 def run_ppo(extra, run_dir):
-    cmd = [sys.executable, os.path.join(ROOT, "ppo_dt.py"), *SMALL, "--run-dir", str(run_dir), *extra]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # tiny matmuls: threads only contend on a shared CPU
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    """(metrics rows, stdout) of a ppo_dt.py run with the tiny flags, which must succeed."""
+    cache = os.path.join(os.path.dirname(str(run_dir)), "puredt_cache")
+    out = ok(run_script("ppo_dt.py", [*SMALL, "--run-dir", str(run_dir), *extra], script_env(cache)))
     assert "requires_grad=True to a scalar" not in out.stderr  # no torch warning printed every iteration
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(r) for r in f], out.stdout
+    return metrics_rows(run_dir), out.stdout
 
 
 def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path):
@@ -299,20 +294,6 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
 # ---- ratios exactly 1 before an update, bounded ratios, the update step with hand values -----------------
 
 
-def saturated_model(state_dim, act_dim, seed=0, positive=False):
-    """Pre-tanh means 6-8 and log_std -5, the regime NLL pretraining on actions at +-1 reaches (see test_grpo_dt)."""
-    torch.manual_seed(seed)
-    cfg = DTConfig(state_dim, act_dim, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=1)
-    model = DecisionTransformer(cfg).eval()
-    with torch.no_grad():
-        head = model.action_head
-        head.weight.mul_(0.5)
-        sign = torch.ones(act_dim) if positive else torch.where(torch.rand(act_dim) < 0.5, -1.0, 1.0)
-        head.bias[:act_dim] = sign * (6.2 + 1.6 * torch.rand(act_dim))
-        head.bias[act_dim:] = -30.0  # squashed log_std -5
-    return model
-
-
 def saturated_batch(env_id, state_dim, act_dim, length, positive=False):
     """Trajectories of a saturated policy through ppo_dt's own rollout and storage path, as a batch."""
     model = saturated_model(state_dim, act_dim, positive=positive)
@@ -335,7 +316,7 @@ def saturated_cases():
 
 @pytest.mark.parametrize("case", ["hopper 3 dims x 15 steps", "door 28 dims x 10 steps"])
 def test_ratios_are_one_before_any_update_for_a_saturated_policy(saturated_cases, case):
-    """Issue 8, section 2: on the old code (pre-tanh sample log-prob stored) these token ratios were 0 to 1e-22."""
+    """Had the pre-tanh sample's own log-prob been stored, these token ratios would be 0 to 1e-22 (measured)."""
     model, _, batch = saturated_cases[case]
     m = batch["step_mask"]
     with torch.no_grad():
@@ -368,7 +349,7 @@ def run_update(model, ref, batch, args, target_entropy, stale_kappa_grad=None):
 
 
 def test_a_token_drifting_100_nats_gives_a_finite_loss_and_gradients(saturated_cases):
-    """Issue 8, section 3: exp(100) overflows float32; the bounded log-ratio keeps loss and step finite."""
+    """A saturated policy: exp(100) overflows float32; the bounded log-ratio keeps loss and step finite."""
     model, _, batch = saturated_cases["door 28 dims x 10 steps"]
     model = copy.deepcopy(model)
     batch = dict(batch, logp=batch["logp"] - 100.0)

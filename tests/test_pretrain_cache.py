@@ -93,8 +93,8 @@ def test_a_replaced_dataset_gets_a_new_pretraining_never_the_old_model(tmp_path,
 
 
 def test_a_model_trained_by_code_that_has_since_changed_is_not_reused(tmp_path, monkeypatch):
-    """Issue 8 fixed the model's initialisation; a pretraining cached before such a fix must not reach a finetuning
-    run after it. The key follows the pretraining's code: same code, same key; one edited line, a new key."""
+    """After a fix to the model (its embeddings' initialisation, say), a pretraining cached before the fix must not
+    reach a finetuning run. The key follows the pretraining's code: same code, same key; one edited line, a new key."""
     root = tmp_path / "checkout"
     for name in pretrain_cache.PRETRAINING_SOURCES:
         (root / name).parent.mkdir(parents=True, exist_ok=True)

@@ -1,23 +1,18 @@
 """Q-guided GRPO-DT's pieces (q_grpo_dt.py) with values that can fail, and a resumable end-to-end run."""
 
 import copy
-import json
 import math
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+from helpers import HOPPER, TINY, metrics_rows, ok, run_script, script_env
 
 import q_grpo_dt
 from common.envs import DATASETS
 from common.model import DecisionTransformer, DTConfig
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 # ---- Q-scored group advantages (Eq. normalization with R(a_i) = Q(s, a_i)) ----------------------
 
@@ -380,22 +375,15 @@ def test_grpo_policy_step_raises_the_log_prob_of_positive_advantage_actions():
 # ---- end to end: runs, only full trajectories touch the env, resumes with the same numbers -----------------
 
 
-SMALL = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-score-points", "2", "--group-size", "4",
-         "--n-batch", "8", "--n-updates", "2", "--eval-episodes", "2", "--critic-steps", "5", "--critic-batch", "16",
-         "--critic-hidden", "32", "--delta-r", "0.0", "--critic-pretrain-steps", "20", "--generated-steps", "2000",
-         "--no-cuda"]  # fmt: skip
+SMALL = [*HOPPER, *TINY["q_grpo_dt.py"], "--critic-pretrain-steps", "20", "--no-cuda"]
 
 
 def run_q_grpo(extra, run_dir):
-    cmd = [sys.executable, os.path.join(ROOT, "q_grpo_dt.py"), *SMALL, "--run-dir", str(run_dir), *extra]
-    # One BLAS thread: on a shared 2-core machine, 2 threads per process can be ~30x slower (measured).
+    """(metrics rows, stdout) of a q_grpo_dt.py run with the tiny flags, which must succeed."""
     # The offline data (a generated stand-in: the tiny checkpoint names no file) goes to a cache of the test's own.
     cache = os.path.join(os.path.dirname(str(run_dir)), "puredt_cache")
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PUREDT_CACHE_DIR": cache}
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(r) for r in f], out.stdout
+    out = ok(run_script("q_grpo_dt.py", [*SMALL, "--run-dir", str(run_dir), *extra], script_env(cache)))
+    return metrics_rows(run_dir), out.stdout
 
 
 def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path):

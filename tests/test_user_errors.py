@@ -12,58 +12,33 @@ import os
 import subprocess
 import sys
 
+import helpers
 import numpy as np
 import pytest
 import torch
+from helpers import HOPPER, ROOT, one_line_error, script_env
 
 from common.checkpoint import NonFiniteError, SaveError, checkpoint_problem, load_checkpoint, save_checkpoint
 from common.model import DecisionTransformer, DTConfig
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FINETUNING = ("grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py")
-# Tiny settings of each script on the conftest's tiny checkpoint (hidden 16, 1 layer, 1 head, max_length 5).
 TINY = {
-    "grpo_dt.py": ["--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4", "--l-traj", "3", "--l-eval",
-                   "10", "--n-batch", "8", "--n-updates", "2", "--eval-episodes", "2", "--delta-r", "0.0"],
-    "ppo_dt.py": ["--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2", "--eval-episodes", "2",
-                  "--value-hidden", "16", "--c-online", "2"],
-    "q_grpo_dt.py": ["--generated-steps", "2000", "--n-traj-sample", "2", "--n-score-points", "2", "--group-size",
-                     "4", "--n-batch", "8", "--n-updates", "2", "--eval-episodes", "2", "--critic-steps", "5",
-                     "--critic-batch", "16", "--critic-hidden", "32", "--delta-r", "0.0", "--critic-pretrain-steps",
-                     "5"],
+    **helpers.TINY,
+    # no shape flags: odt_td3.py takes its model's shape from --pretrained-path (what a user did not give is tested)
     "odt_td3.py": ["--mode", "odt", "--generated-steps", "2000", "--batch-size", "8", "--pretrain-updates", "4",
                    "--log-every", "2", "--actor-steps", "2", "--eval-episodes", "2", "--min-env-steps", "40",
                    "--replay-size", "50", "--warmup-steps", "10"],
-    "iql.py": ["--generated-steps", "2000", "--batch-size", "8", "--critic-pretrain-steps", "4", "--log-every", "2",
-               "--updates-per-iter", "2", "--eval-episodes", "2", "--min-env-steps", "40", "--replay-size", "50",
-               "--warmup-steps", "10", "--critic-hidden", "16"],
-    "pretrain_dt.py": ["--hidden-size", "16", "--n-layer", "1", "--n-head", "1", "--batch-size", "8", "--context", "4",
-                       "--generated-steps", "600", "--eval-every", "4", "--eval-episodes", "2", "--log-every", "2",
-                       "--warmup-steps", "5", "--num-updates", "4"],
+    "pretrain_dt.py": [*helpers.TINY["pretrain_dt.py"], "--num-updates", "4"],
 }  # fmt: skip
 PATCHED_RUN = "import runpy, sys\nsys.argv = {argv!r}\nrunpy.run_path(sys.argv[0], run_name='__main__')\n"
 
 
 def run(script, extra, run_dir, cache, pretrained=None, patch=""):
     """The script as a user runs it; ``patch``: Python run first in the same process (an accident to simulate)."""
-    argv = [os.path.join(ROOT, script), "--env-id", "hopper-random-v2", *TINY[script], "--no-cuda",
+    argv = [os.path.join(ROOT, script), *HOPPER, *TINY[script], "--no-cuda",
             "--run-dir", str(run_dir), *extra] + (["--pretrained-path", pretrained] if pretrained else [])  # fmt: skip
     cmd = [sys.executable, "-c", patch + PATCHED_RUN.format(argv=argv)] if patch else [sys.executable, *argv]
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
-    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
-
-
-def one_line_error(out):
-    """The run failed with exactly one line on stderr, no traceback; returns that line."""
-    assert out.returncode != 0, out.stdout[-2000:]
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
-    return lines[0]
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("puredt_cache")
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=script_env(cache))
 
 
 def tiny_model():
