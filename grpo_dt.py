@@ -47,21 +47,23 @@ import numpy as np
 import torch
 import tyro
 
-from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
 from common.model import (
     ContextWindow,
-    DecisionTransformer,
     action_variance,
     build_optimizer,
     fill_predicted_return,
+    masked_mean,
+    policy_on_windows,
     tanh_gaussian_entropy,
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
 )
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
+    Run,
     UserError,
     apply_learning_rate,
     check_args,
@@ -100,7 +102,6 @@ PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
 N_FULL = {"mujoco": 1, "adroit": 5, "antmaze": 1}
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
-FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds memory)
 # Bound on |log w| before exp (section 3 of issue 8). A sequence log-ratio sums L_traj x dim(A) terms
 # and exp overflows float32 above 88.7 nats. Inside [-20, 20] nothing changes; beyond it: with A > 0 and
 # w > e^20 the clipped term is already the min (zero gradient), with w < e^-20 the term's gradient is
@@ -363,18 +364,6 @@ def discounted_sum(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return (rewards * gamma ** np.arange(rewards.shape[-1])).sum(-1)
 
 
-def policy_on_windows(model: DecisionTransformer, windows: dict, chunk: int = FORWARD_CHUNK):
-    """(mu, log_std) [N, act_dim] at the newest step of N stored context windows."""
-    mus, log_stds = [], []
-    for i in range(0, len(windows["states"]), chunk):
-        w = {k: v[i : i + chunk] for k, v in windows.items()}
-        mask = None if bool(w["mask"].all()) else w["mask"]
-        mu, log_std = model(w["states"], w["actions"], w["rtg"], w["timesteps"], mask)
-        mus.append(mu[:, -1])
-        log_stds.append(log_std[:, -1])
-    return torch.cat(mus), torch.cat(log_stds)
-
-
 def rollout(model, envs, window, obs, rtg, n_steps, n_sampled, gamma, state_mean, state_std, rtg_scale,
             bf16=False, record_snapshots=False, until_done=False):  # fmt: skip
     """Step all environments of ``envs`` together: n_sampled sampled steps, then mean-action steps.
@@ -571,11 +560,6 @@ def step_log_probs(model, entries: dict, return_grad: bool = False) -> tuple[tor
     return tanh_gaussian_log_prob(mu, log_std, entries["actions"]), mu, log_std
 
 
-def masked_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-    """Mean of x [B, L] over the valid steps (m [B, L] float)."""
-    return (x * m).sum() / m.sum().clamp(min=1.0)
-
-
 def grpo_update_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, args: Args, target_entropy: float,
                      iteration: Optional[int] = None, where: str = "an update") -> dict:  # fmt: skip
     """Algorithm 1 line 10, one optimizer step on a batch of stored sub-trajectories; returns its statistics.
@@ -701,9 +685,7 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
-    os.makedirs(args.run_dir, exist_ok=True)
-    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
-    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+    run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
 
     # ALGO LOGIC: the pretrained policy, its fixed state statistics, optimizers
     model, pre = load_checkpoint(ckpt_file, device)
@@ -727,11 +709,11 @@ if __name__ == "__main__":
 
     replay: list[dict] = []  # FIFO of full trajectories
     sub_buffer: Optional[dict] = None  # FIFO of sub-trajectories
-    start_iter, env_steps, n_policy_updates = 0, 0, 0
+    env_steps, n_policy_updates = 0, 0
 
     # TRY NOT TO MODIFY: resume (buffers, optimizers, RNG and counters included)
-    if args.resume and os.path.exists(run_ckpt):
-        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+    start_iter, ck = run.start(rng, device)
+    if ck is not None:
         model.load_state_dict(ck["model_state"])
         ref_model.load_state_dict(ck["ref_model_state"])
         optimizer.load_state_dict(ck["optimizer"])
@@ -739,39 +721,7 @@ if __name__ == "__main__":
         apply_learning_rate(optimizer, args.learning_rate)  # this run's rates, not the saved ones
         apply_learning_rate(kappa_optimizer, args.kappa_lr)
         replay, sub_buffer = ck["replay"], ck["sub_buffer"]
-        start_iter, env_steps, n_policy_updates = ck["iteration"], ck["env_steps"], ck["n_policy_updates"]
-        rng.bit_generator.state = ck["numpy_rng"]
-        torch.set_rng_state(ck["torch_rng"])
-        print(f"resumed from {run_ckpt} at iteration {start_iter}")
-        if os.path.exists(metrics_path):
-            with open(metrics_path) as f:
-                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
-            with open(metrics_path, "w") as f:
-                f.writelines(kept)
-    elif os.path.exists(metrics_path):
-        os.remove(metrics_path)
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
-                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
-
-    def log(row: dict) -> None:
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        if args.track:
-            wandb.log(row, step=row["iteration"])
-
-    def save(iteration: int) -> None:
-        save_checkpoint(
-            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
-            eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
-            dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, args=asdict(args),
-            iteration=iteration, env_steps=env_steps, n_policy_updates=n_policy_updates,
-            ref_model_state=ref_model.state_dict(), optimizer=optimizer.state_dict(),
-            kappa_optimizer=kappa_optimizer.state_dict(), replay=replay, sub_buffer=sub_buffer,
-            numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
-        )  # fmt: skip
+        env_steps, n_policy_updates = ck["env_steps"], ck["n_policy_updates"]
 
     def capture(name: str) -> None:  # --capture-video: the first evaluation episode, rendered offscreen
         video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", f"{name}.gif"), args.g_online,
@@ -786,12 +736,11 @@ if __name__ == "__main__":
         check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
         score = float(spec.normalized_score(returns).mean())
         print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
-        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
+        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
         if args.capture_video:
             capture("pretrained")
-    elif os.path.exists(metrics_path):  # a resumed run keeps its best so far
-        with open(metrics_path) as f:
-            scores = [r["eval/normalized_score"] for r in map(json.loads, f) if r["iteration"] > 0]
+    else:  # a resumed run keeps its best so far
+        scores = [r["eval/normalized_score"] for r in run.rows() if r["iteration"] > 0]
         best_score = max(scores, default=best_score)
 
     n_sub = args.n_traj_sample * args.n_reset_points * args.group_size
@@ -909,7 +858,7 @@ if __name__ == "__main__":
                "rollout/full_return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
                **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
-        log(row)
+        run.log(row)
         print(
             f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
             f"env_steps {env_steps}  kept {stats['sub/kept_fraction']:.2f}  "
@@ -919,13 +868,19 @@ if __name__ == "__main__":
             f"time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
-            save(iteration)
+            run.save(
+                iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+                eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
+                dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, env_steps=env_steps,
+                n_policy_updates=n_policy_updates, ref_model_state=ref_model.state_dict(),
+                optimizer=optimizer.state_dict(), kappa_optimizer=kappa_optimizer.state_dict(), replay=replay,
+                sub_buffer=sub_buffer,
+            )  # fmt: skip
         if args.capture_video and score.mean() > best_score:
             capture("best")
         best_score = max(best_score, float(score.mean()))
     if args.capture_video:
         capture("final")
     sub_envs.close()
-    print(f"checkpoint: {run_ckpt}")
-    if args.track:
-        wandb.finish()
+    print(f"checkpoint: {run.checkpoint}")
+    run.finish()

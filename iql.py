@@ -46,12 +46,14 @@ import torch
 import torch.nn as nn
 import tyro
 
-from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
-from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, returns_to_go, sample_trajectory_indices
-from common.envs import DatasetError, get_spec
-from common.model import ContextWindow, build_optimizer, tanh_gaussian_entropy, tanh_gaussian_log_prob
+from common.checkpoint import check_diverged, check_finite, load_checkpoint
+from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, returns_to_go, sample_segments
+from common.envs import DatasetError, get_spec, transform_reward
+from common.evaluation import evaluate
+from common.model import ContextWindow, build_optimizer, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
+    Run,
     UserError,
     apply_learning_rate,
     check_args,
@@ -60,6 +62,7 @@ from common.runs import (
     write_config,
 )
 from common.state import BatchEnv
+from common.td3 import polyak_update
 from common.video import record_episode
 
 # Per-dataset values (docs/iql.md, implementation details 2-5). Yan et al.'s code is the source wherever its values
@@ -260,22 +263,6 @@ def pretrain_flags_for(args: Args) -> str:
 # ALGO LOGIC: the pieces of IQL with a DT actor, as plain functions
 
 
-def reward_transform(rewards: np.ndarray, env_id: str) -> np.ndarray:
-    """Yan et al.'s per-environment reward transform, for the critic: hammer r/1000, pen and door r/100, AntMaze r-1.
-
-    The DT's RTG tokens keep the raw rewards (odt_td3.py's convention: the transforms are the critic's).
-    """
-    family = get_spec(env_id).family
-    rewards = np.asarray(rewards, np.float32)
-    if family == "hammer":
-        return rewards / 1000.0
-    if family in ("pen", "door"):
-        return rewards / 100.0
-    if family == "antmaze":
-        return rewards - 1.0
-    return rewards
-
-
 def binarize_timesteps(timesteps: torch.Tensor, bits: int) -> torch.Tensor:
     """Timesteps [...] -> their ``bits`` binary digits, most significant first, float [..., bits].
 
@@ -324,12 +311,6 @@ class IQLCritic(nn.Module):
     def value(self, states, timesteps=None) -> torch.Tensor:
         """states [..., obs], timesteps [...] -> V [...]."""
         return self.v(self._inputs([states], timesteps)).squeeze(-1)
-
-
-def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of x [B, K] over the real positions of mask [B, K]."""
-    m = mask.to(x.dtype)
-    return (x * m).sum() / m.sum()
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float, mask: torch.Tensor) -> torch.Tensor:
@@ -399,13 +380,6 @@ def iql_actor_loss(mu, log_std, actions, mask, advantage, temperature, args: Arg
     return loss, entropy, stats
 
 
-def polyak(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """target <- (1 - tau) target + tau source."""
-    with torch.no_grad():
-        for pt, ps in zip(target.parameters(), source.parameters()):
-            pt.lerp_(ps, tau)
-
-
 def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
     """ODT's hindsight return relabeling, which Yan et al.'s replay keeps: RTG tokens = achieved return-to-go.
 
@@ -438,7 +412,7 @@ def with_next_observations(trajectory: dict) -> dict:
 
 def flatten_replay(trajectories: list[dict], state_mean, state_std, env_id: str) -> dict:
     """Concatenate trajectories once per iteration into flat arrays, with next states and the critic's rewards."""
-    cat = np.concatenate
+    cat, family = np.concatenate, get_spec(env_id).family
     lengths = np.array([len(t["rewards"]) for t in trajectories])
 
     def norm(key):
@@ -451,38 +425,10 @@ def flatten_replay(trajectories: list[dict], state_mean, state_std, env_id: str)
         "next_states": norm("next_observations"),
         "actions": cat([t["actions"] for t in trajectories]).astype(np.float32),
         "rtg": cat([t["rtg"] for t in trajectories]).astype(np.float32),
-        "critic_rewards": reward_transform(cat([t["rewards"] for t in trajectories]), env_id),
+        "critic_rewards": transform_reward(family, cat([t["rewards"] for t in trajectories]).astype(np.float32)),
         "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
         "timesteps": cat([np.arange(n) for n in lengths]),
     }
-
-
-def sample_segments(flat: dict, context: int, batch_size: int, rng: np.random.Generator, device) -> dict:
-    """ODT's sampling: p(tau) proportional to length, uniform start in [0, T-1], K steps cut at the end, left-padded.
-
-    Returns [B, K, ...] tensors (states, next_states, actions, rtg [B, K, 1], critic_rewards, terminals,
-    timesteps, mask [B, K] True on real steps).
-    """
-    K = context
-    traj = sample_trajectory_indices(flat["lengths"], batch_size, rng)  # [B]
-    length = flat["lengths"][traj]
-    start = rng.integers(0, length)  # [B]
-    n_real = np.minimum(K, length - start)  # [B]
-    position = np.arange(K)[None, :]  # [1, K]
-    mask = position >= (K - n_real)[:, None]  # [B, K], padding on the left
-    rows = flat["offsets"][traj, None] + start[:, None] + position - (K - n_real)[:, None]  # [B, K]
-    rows = np.where(mask, rows, 0)
-
-    def gather(key):
-        out = flat[key][rows]  # [B, K, ...]
-        out[~mask] = 0
-        return torch.from_numpy(out).to(device)
-
-    batch = {key: gather(key) for key in ("states", "next_states", "actions", "critic_rewards", "terminals")}
-    batch["rtg"] = gather("rtg")[..., None]  # [B, K, 1]
-    batch["timesteps"] = gather("timesteps").long()
-    batch["mask"] = torch.from_numpy(mask).to(device)
-    return batch
 
 
 @torch.no_grad()
@@ -526,31 +472,6 @@ def collect_trajectories(model, env_id, n, seed, online_rtg, context, state_mean
     return trajectories, steps
 
 
-@torch.no_grad()
-def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device):
-    """n_episodes in parallel with the mean action tanh(mu), conditioned on target_return; (returns, lengths)."""
-    model.eval()
-    envs = BatchEnv(env_id, n_episodes)
-    obs = envs.reset(seed)
-    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n_episodes, float(target_return))
-    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
-    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
-    while envs.alive.any():
-        alive = np.flatnonzero(envs.alive)
-        action = window.act(model, deterministic=True)[0].cpu().numpy()
-        window.push_action(alive, action[alive])
-        obs, reward, _, _ = envs.step(action)
-        returns[alive] += reward[alive]
-        lengths[alive] += 1
-        rtg[alive] -= reward[alive]
-        cont = alive[envs.alive[alive]]
-        if len(cont):
-            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
-    envs.close()
-    return returns, lengths
-
-
 def validate_args(args: Args) -> None:
     """Reject nonsense values once presets are resolved, before any work: one line each (UserError)."""
     check_args(
@@ -583,8 +504,8 @@ if __name__ == "__main__":
         args = resolve(args)
         spec = get_spec(args.env_id)
         validate_args(args)
-        resume_from = prepare_run_dir(args, runtime=("dataset_source", "context", "rtg_scale", "eval_context",
-                                                     "critic_pretrain_steps"))  # refuses to lose a run  # fmt: skip
+        prepare_run_dir(args, runtime=("dataset_source", "context", "rtg_scale", "eval_context",
+                                       "critic_pretrain_steps"))  # refuses to lose a run  # fmt: skip
         offline, args.dataset_source = load_trajectories(
             args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed,
             download=args.download,
@@ -601,9 +522,7 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
-    os.makedirs(args.run_dir, exist_ok=True)
-    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
-    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+    run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
 
     # ALGO LOGIC: the pretrained stochastic DT (its state statistics, RTG scale, context), the critic, optimizers
     model, pre = load_checkpoint(ckpt_file, device)
@@ -643,12 +562,11 @@ if __name__ == "__main__":
         with_next_observations(t)
         t["rtg"] = returns_to_go(t["rewards"], args.rtg_scale)
     replay = seed_replay(offline, args.replay_size)
-    start_iter, env_steps, n_episodes, n_updates = 0, 0, 0, 0
+    env_steps, n_episodes, n_updates = 0, 0, 0
 
     # TRY NOT TO MODIFY: resume (replay, critic, targets, optimizers, RNG and counters included)
-    resumed = resume_from is not None
-    if resumed:
-        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+    start_iter, ck = run.start(rng, device)
+    if ck is not None:
         model.load_state_dict(ck["model_state"])
         optimizer.load_state_dict(ck["optimizer"])
         scheduler.load_state_dict(ck["scheduler"])
@@ -660,40 +578,17 @@ if __name__ == "__main__":
         apply_learning_rate(temperature_optimizer, args.temperature_lr)
         apply_learning_rate(critic_optimizer, args.critic_lr)
         replay = ck["replay"]
-        start_iter, env_steps = ck["iteration"], ck["env_steps"]
-        n_episodes, n_updates = ck["n_episodes"], ck["n_updates"]
-        rng.bit_generator.state = ck["numpy_rng"]
-        torch.set_rng_state(ck["torch_rng"])
-        print(f"resumed from {run_ckpt} at iteration {start_iter}")
-        if os.path.exists(metrics_path):
-            with open(metrics_path) as f:
-                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
-            with open(metrics_path, "w") as f:
-                f.writelines(kept)
-    elif os.path.exists(metrics_path):
-        os.remove(metrics_path)
-    if args.track:
-        import wandb
+        env_steps, n_episodes, n_updates = ck["env_steps"], ck["n_episodes"], ck["n_updates"]
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
-                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
-
-    def log(row: dict) -> None:
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        if args.track:
-            wandb.log(row, step=row["iteration"])
-
-    def save(iteration: int) -> None:
-        save_checkpoint(  # refuses non-finite weights (the last good checkpoint is kept)
-            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+    def save(iteration: int) -> None:  # after critic pretraining (iteration 0), then on the loop's schedule
+        run.save(  # refuses non-finite weights (the last good checkpoint is kept)
+            iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
             eval_rtg=args.eval_rtg, eval_context=args.eval_context, dataset=args.env_id,
-            dataset_source=args.dataset_source, pretrained_from=ckpt_file, args=asdict(args), iteration=iteration,
-            env_steps=env_steps, n_episodes=n_episodes, n_updates=n_updates, optimizer=optimizer.state_dict(),
+            dataset_source=args.dataset_source, pretrained_from=ckpt_file, env_steps=env_steps,
+            n_episodes=n_episodes, n_updates=n_updates, optimizer=optimizer.state_dict(),
             scheduler=scheduler.state_dict(), temperature_optimizer=temperature_optimizer.state_dict(),
             critic_state=critic.state_dict(), critic_target_state=critic_target.state_dict(),
-            critic_optimizer=critic_optimizer.state_dict(), replay=replay, numpy_rng=rng.bit_generator.state,
-            torch_rng=torch.get_rng_state(),
+            critic_optimizer=critic_optimizer.state_dict(), replay=replay,
         )  # fmt: skip
 
     def run_eval() -> tuple[np.ndarray, np.ndarray]:
@@ -736,13 +631,13 @@ if __name__ == "__main__":
                 cstats.update(astats, actor_loss=loss.detach(), grad_norm=grad_norm, temperature=temperature.detach())
                 n_updates += 1
             # Yan et al. update the target critic after each actor step; in IQL every critic step has one
-            polyak(critic_target, critic, args.tau)
+            polyak_update(critic_target, critic, args.tau)
             for k, v in cstats.items():
                 stats.setdefault(k, []).append(float(v))
         return {f"train/{k}": float(np.mean(v)) for k, v in stats.items()}
 
     # ALGO LOGIC: the pretrained DT's score, then critic pretraining on the offline data (the DT does not move)
-    if not resumed:
+    if ck is None:
         returns, lengths = run_eval()
         score = spec.normalized_score(returns)
         print(f"pretrained policy: normalized score {score.mean():.2f}, return {returns.mean():.1f}")
@@ -758,9 +653,9 @@ if __name__ == "__main__":
         check_diverged("critic pretraining", **divergence_bounds(pstats, target_entropy, flat["critic_rewards"],
                                                                  args.gamma))  # before row 0 and save(0)  # fmt: skip
         del flat
-        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
-             "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
-             "eval/length": float(lengths.mean()), **pstats, "time/pretrain": time.time() - t0})  # fmt: skip
+        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
+                 "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+                 "eval/length": float(lengths.mean()), **pstats, "time/pretrain": time.time() - t0})  # fmt: skip
         save(0)
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -804,7 +699,7 @@ if __name__ == "__main__":
             row.update({"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
                         "eval/return": float(returns.mean()), "eval/length": float(lengths.mean())})  # fmt: skip
         row.update({f"time/{k}": v for k, v in times.items()})
-        log(row)
+        run.log(row)
         print(
             f"iter {iteration}/{args.iterations}  score {row.get('eval/normalized_score', math.nan):6.2f}  "
             f"return {row.get('eval/return', math.nan):8.1f}  env_steps {env_steps}  "
@@ -815,11 +710,10 @@ if __name__ == "__main__":
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
             save(iteration)
-    print(f"checkpoint: {run_ckpt}")
+    print(f"checkpoint: {run.checkpoint}")
     if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
         video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.eval_rtg,
                                args.eval_context, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
                                device)  # fmt: skip
         print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
-    if args.track:
-        wandb.finish()
+    run.finish()

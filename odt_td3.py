@@ -46,21 +46,22 @@ from typing import Literal, Optional
 
 import numpy as np
 import torch
-import torch.nn as nn
 import tyro
 
-from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
-from common.datasets import load_trajectories, returns_to_go, sample_trajectory_indices, state_mean_std
-from common.envs import DatasetError, get_spec
+from common.checkpoint import check_diverged, check_finite, load_checkpoint
+from common.datasets import load_trajectories, returns_to_go, sample_segments, state_mean_std
+from common.envs import DatasetError, get_spec, transform_reward
 from common.model import (
     ContextWindow,
     DecisionTransformer,
     DTConfig,
     build_optimizer,
+    masked_mean,
     tanh_gaussian_entropy,
     tanh_gaussian_log_prob,
 )
 from common.runs import (
+    Run,
     UserError,
     apply_learning_rate,
     check_args,
@@ -69,6 +70,7 @@ from common.runs import (
     write_config,
 )
 from common.state import BatchEnv
+from common.td3 import TwinCritic, polyak_update, td3_target
 from common.video import record_episode
 
 # Per-dataset values: Yan et al.'s published commands (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers,
@@ -112,9 +114,6 @@ PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
 # (or relocate, maze2d) and 0.001 otherwise (MuJoCo, door, AntMaze). It multiplies the transformed rewards.
 RTG_SCALE_BY_FAMILY = {"pen": 1.0, "hammer": 1.0}
 DEFAULT_RTG_SCALE = 1e-3
-# Their main.py: HAMMER_REWARD_SCALE_CONST 1000, PEN_REWARD_SCALE_CONST 100 (pen, door, relocate),
-# MUJOCO_REWARD_SCALE_CONST 1; AntMaze rewards minus 1 (reward_transform).
-HAMMER_REWARD_DIVISOR, PEN_DOOR_REWARD_DIVISOR, ANTMAZE_REWARD_SHIFT = 1000.0, 100.0, 1.0
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
 # Divergence guard (docs/odt_td3.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
@@ -300,7 +299,7 @@ def critic_uses_layer_norm(env_id: str) -> bool:
 
 
 def reward_transform(rewards: np.ndarray, env_id: str) -> np.ndarray:
-    """Their per-environment reward transform: hammer r/1000, pen and door r/100, AntMaze r - 1, MuJoCo r.
+    """Their per-environment reward transform (``common.envs.transform_reward``) on float32 rewards.
 
     Their main.py applies it to the offline data (``_load_dataset``) and wraps every environment in
     ``TransformReward`` with it, so everything downstream sees transformed rewards: the rollouts'
@@ -308,39 +307,7 @@ def reward_transform(rewards: np.ndarray, env_id: str) -> np.ndarray:
     returns-to-go), and the critic. Here too; only the logged returns and normalised scores use the
     raw rewards (``raw_rewards``).
     """
-    family = get_spec(env_id).family
-    rewards = np.asarray(rewards, np.float32)
-    if family == "hammer":
-        return rewards / HAMMER_REWARD_DIVISOR
-    if family in ("pen", "door"):
-        return rewards / PEN_DOOR_REWARD_DIVISOR
-    if family == "antmaze":
-        return rewards - ANTMAZE_REWARD_SHIFT
-    return rewards
-
-
-class TwinCritic(nn.Module):
-    """TD3's two Q(s, a) MLPs, 2 hidden layers of ``hidden`` with ReLU; optional parameter-free LayerNorm."""
-
-    def __init__(self, state_dim: int, act_dim: int, hidden: int = 256, layer_norm: bool = False):
-        super().__init__()
-
-        def q_net():
-            layers, width = [], state_dim + act_dim
-            for _ in range(2):
-                layers.append(nn.Linear(width, hidden))
-                if layer_norm:
-                    layers.append(nn.LayerNorm(hidden, elementwise_affine=False))  # no scale, no shift
-                layers.append(nn.ReLU())
-                width = hidden
-            return nn.Sequential(*layers, nn.Linear(hidden, 1))
-
-        self.q1, self.q2 = q_net(), q_net()
-
-    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """states [..., state_dim], actions [..., act_dim] -> (Q1, Q2), each [...]."""
-        x = torch.cat([states, actions], dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+    return transform_reward(get_spec(env_id).family, np.asarray(rewards, np.float32))  # float32, as their data
 
 
 def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
@@ -407,34 +374,6 @@ def flatten_replay(trajectories: list[dict], state_mean, state_std) -> dict:
     }
 
 
-def sample_segments(flat: dict, context: int, batch_size: int, rng: np.random.Generator, device) -> dict:
-    """ODT's sampling (p(tau) proportional to length, uniform start, left padding), as SegmentBatcher.sample.
-
-    Returns [B, K, ...] tensors (states, next_states, actions, rtg [B, K, 1], rewards, terminals,
-    timesteps, mask). The real steps are right-aligned, so position K-1 is always real.
-    """
-    K = context
-    traj = sample_trajectory_indices(flat["lengths"], batch_size, rng)  # [B]
-    length = flat["lengths"][traj]
-    start = rng.integers(0, length)  # [B], uniform in [0, T-1]
-    n_real = np.minimum(K, length - start)  # [B]
-    position = np.arange(K)[None, :]  # [1, K]
-    mask = position >= (K - n_real)[:, None]  # [B, K], padding on the left
-    rows = flat["offsets"][traj, None] + start[:, None] + position - (K - n_real)[:, None]  # [B, K]
-    rows = np.where(mask, rows, 0)
-
-    def gather(key):
-        out = flat[key][rows]  # [B, K, ...]
-        out[~mask] = 0
-        return torch.from_numpy(out).to(device)
-
-    batch = {key: gather(key) for key in ("states", "next_states", "actions", "rewards", "terminals")}
-    batch["rtg"] = gather("rtg")[..., None]  # [B, K, 1]
-    batch["timesteps"] = gather("timesteps").long()
-    batch["mask"] = torch.from_numpy(mask).to(device)
-    return batch
-
-
 def shifted_window(batch: dict, rtg_scale: float) -> dict:
     """The context window one step later: position t of the result holds step t+1 of the batch's window.
 
@@ -455,24 +394,6 @@ def shifted_window(batch: dict, rtg_scale: float) -> dict:
     }
 
 
-def td3_target(critic_target, next_states, next_actions, rewards, terminals, gamma, policy_noise, noise_clip, noise):
-    """TD3's target y = r + gamma * (1 - done) * min(Q1', Q2')(s', clip(a' + clip(sigma*eps, -c, c), -1, 1)).
-
-    ``noise`` is a standard-normal tensor shaped like ``next_actions`` (drawn by the caller);
-    ``terminals`` marks true terminals only, so a time-out still bootstraps.
-    """
-    smoothing = (policy_noise * noise).clamp(-noise_clip, noise_clip)
-    smoothed = (next_actions + smoothing).clamp(-1.0, 1.0)
-    q1, q2 = critic_target(next_states, smoothed)
-    return rewards + gamma * (1.0 - terminals) * torch.minimum(q1, q2)
-
-
-def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of x [B, K] over the real positions of mask [B, K]."""
-    m = mask.to(x.dtype)
-    return (x * m).sum() / m.sum()
-
-
 def odt_td3_actor_loss(critic, states, pred_actions, target_actions, mask, alpha: float):
     """ODT+TD3's actor loss: MSE(a_hat, a) + alpha * (-Q1(s, a_hat)), both over every real position.
 
@@ -484,13 +405,6 @@ def odt_td3_actor_loss(critic, states, pred_actions, target_actions, mask, alpha
         return mse, mse, torch.zeros(())
     q1 = masked_mean(critic(states, pred_actions)[0], mask)
     return mse - alpha * q1, mse, q1
-
-
-def polyak(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """target <- (1 - tau) target + tau source."""
-    with torch.no_grad():
-        for pt, ps in zip(target.parameters(), source.parameters()):
-            pt.lerp_(ps, tau)
 
 
 def optimizer_params(optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
@@ -678,9 +592,7 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
-    os.makedirs(args.run_dir, exist_ok=True)
-    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
-    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+    run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
     td3 = args.mode == "odt_td3"
 
     # ALGO LOGIC: the DT (deterministic for ODT+TD3, stochastic for ODT), its fixed state statistics, the critic
@@ -727,12 +639,11 @@ if __name__ == "__main__":
         t["rewards"] = reward_transform(t["rewards"], args.env_id)
         t["rtg"] = returns_to_go(t["rewards"], args.rtg_scale)
     replay = seed_replay(offline, args.replay_size)
-    start_iter, env_steps, n_episodes, n_updates = 0, 0, 0, 0
+    env_steps, n_episodes, n_updates = 0, 0, 0
 
     # TRY NOT TO MODIFY: resume (replay, critic, targets, optimizers, RNG and counters included)
-    resumed = args.resume and os.path.exists(run_ckpt)
-    if resumed:
-        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+    start_iter, ck = run.start(rng, device)
+    if ck is not None:
         model.load_state_dict(ck["model_state"])
         optimizer.load_state_dict(ck["optimizer"])
         scheduler.load_state_dict(ck["scheduler"])
@@ -746,46 +657,19 @@ if __name__ == "__main__":
         apply_learning_rate(optimizer, args.learning_rate, scheduler)
         apply_learning_rate(temperature_optimizer, args.temperature_lr)
         replay = ck["replay"]
-        start_iter, env_steps, n_episodes, n_updates = (
-            ck["iteration"],
-            ck["env_steps"],
-            ck["n_episodes"],
-            ck["n_updates"],
-        )
-        rng.bit_generator.state = ck["numpy_rng"]
-        torch.set_rng_state(ck["torch_rng"])
-        print(f"resumed from {run_ckpt} at iteration {start_iter}")
-        if os.path.exists(metrics_path):
-            with open(metrics_path) as f:
-                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
-            with open(metrics_path, "w") as f:
-                f.writelines(kept)
-    elif os.path.exists(metrics_path):
-        os.remove(metrics_path)
-    if args.track:
-        import wandb
+        env_steps, n_episodes, n_updates = ck["env_steps"], ck["n_episodes"], ck["n_updates"]
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
-                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
-
-    def log(row: dict) -> None:
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        if args.track:
-            wandb.log(row, step=row["iteration"])
-
-    def save(iteration: int) -> None:
-        save_checkpoint(
-            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+    def save(iteration: int) -> None:  # after pretraining (iteration 0), then on the loop's schedule
+        run.save(
+            iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
             eval_rtg=args.eval_rtg, eval_context=args.eval_context, dataset=args.env_id,
-            dataset_source=args.dataset_source, args=asdict(args), mode=args.mode, iteration=iteration,
-            env_steps=env_steps, n_episodes=n_episodes, n_updates=n_updates, optimizer=optimizer.state_dict(),
-            scheduler=scheduler.state_dict(), temperature_optimizer=temperature_optimizer.state_dict(),
+            dataset_source=args.dataset_source, mode=args.mode, env_steps=env_steps, n_episodes=n_episodes,
+            n_updates=n_updates, optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
+            temperature_optimizer=temperature_optimizer.state_dict(),
             critic_state=critic.state_dict() if td3 else None,
             critic_target_state=critic_target.state_dict() if td3 else None,
             target_model_state=target_model.state_dict() if td3 else None,
-            critic_optimizer=critic_optimizer.state_dict() if td3 else None,
-            replay=replay, numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+            critic_optimizer=critic_optimizer.state_dict() if td3 else None, replay=replay,
         )  # fmt: skip
 
     def run_eval() -> tuple[np.ndarray, np.ndarray]:
@@ -816,8 +700,8 @@ if __name__ == "__main__":
                 if td3:
                     out.update(td3_actor_step(model, critic, optimizer, scheduler, batch, alpha, args.grad_clip,
                                               where=f"update {n_updates + 1}"))  # fmt: skip
-                    polyak(target_model, model, args.tau)
-                    polyak(critic_target, critic, args.tau)
+                    polyak_update(target_model, model, args.tau)
+                    polyak_update(critic_target, critic, args.tau)
                 else:
                     out.update(odt_actor_step(model, optimizer, scheduler, temperature_optimizer, batch,
                                               target_entropy, args.grad_clip,
@@ -828,7 +712,7 @@ if __name__ == "__main__":
         return {f"train/{k}": float(np.mean(v)) for k, v in stats.items()}
 
     # ALGO LOGIC: offline pretraining (ODT+TD3: the critic too), unless resuming or given a pretrain_dt.py checkpoint
-    if not resumed:
+    if ck is None:
         t0 = time.time()
         if args.pretrained_path is None:
             flat = flatten_replay(offline, state_mean, state_std)
@@ -843,9 +727,9 @@ if __name__ == "__main__":
         returns, lengths = run_eval()
         score = spec.normalized_score(returns)
         print(f"pretrained policy: normalized score {score.mean():.2f}, return {returns.mean():.1f}")
-        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
-             "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
-             "eval/length": float(lengths.mean()), "time/pretrain": time.time() - t0})  # fmt: skip
+        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
+                 "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+                 "eval/length": float(lengths.mean()), "time/pretrain": time.time() - t0})  # fmt: skip
         save(0)
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -889,7 +773,7 @@ if __name__ == "__main__":
             row.update({"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
                         "eval/return": float(returns.mean()), "eval/length": float(lengths.mean())})  # fmt: skip
         row.update({f"time/{k}": v for k, v in times.items()})
-        log(row)
+        run.log(row)
         print(
             f"iter {iteration}/{args.iterations}  score {row.get('eval/normalized_score', float('nan')):6.2f}  "
             f"return {row.get('eval/return', float('nan')):8.1f}  env_steps {env_steps}  "
@@ -900,11 +784,10 @@ if __name__ == "__main__":
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
             save(iteration)
-    print(f"checkpoint: {run_ckpt}")
+    print(f"checkpoint: {run.checkpoint}")
     if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
         video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.eval_rtg,
                                args.eval_context, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
                                device, rtg_reward=lambda r: reward_transform(r, args.env_id))  # fmt: skip
         print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
-    if args.track:
-        wandb.finish()
+    run.finish()

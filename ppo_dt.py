@@ -42,19 +42,21 @@ import torch
 import torch.nn as nn
 import tyro
 
-from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
 from common.model import (
     ContextWindow,
-    DecisionTransformer,
     build_optimizer,
+    masked_mean,
+    policy_on_windows,
     tanh_gaussian_entropy,
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
 )
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
+    Run,
     UserError,
     apply_learning_rate,
     check_args,
@@ -97,7 +99,6 @@ REPLAY_FACTOR = 4  # appendix: "the full-trajectory replay buffer stores 4 times
 ADV_EPS = 1e-8  # CleanRL's advantage normalisation: (A - mean) / (std + 1e-8)
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
-FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds memory)
 # Bound on |log w| before exp (issue 8, section 3; grpo_dt.py has the same bound with the argument):
 # inside [-20, 20] the clipped objective is unchanged, and beyond it only A < 0 with w > e^20 changes,
 # from an overflowing term that would swamp the clipped gradient norm to a constant with no gradient.
@@ -392,18 +393,6 @@ def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
     return float("nan") if var == 0 else float(1.0 - np.var(target - pred) / var)
 
 
-def policy_on_windows(model: DecisionTransformer, windows: dict, chunk: int = FORWARD_CHUNK):
-    """(mu, log_std) [N, act_dim] at the newest step of N stored context windows."""
-    mus, log_stds = [], []
-    for i in range(0, len(windows["states"]), chunk):
-        w = {k: v[i : i + chunk] for k, v in windows.items()}
-        mask = None if bool(w["mask"].all()) else w["mask"]
-        mu, log_std = model(w["states"], w["actions"], w["rtg"], w["timesteps"], mask)
-        mus.append(mu[:, -1])
-        log_stds.append(log_std[:, -1])
-    return torch.cat(mus), torch.cat(log_stds)
-
-
 def step_log_probs(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """log pi(a_t | context_t) [B, L] on the stored windows the policy acted with, and (mu, log_std)."""
     B, L = batch["step_mask"].shape
@@ -411,11 +400,6 @@ def step_log_probs(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torc
     mu, log_std = policy_on_windows(model, windows)
     mu, log_std = mu.view(B, L, -1), log_std.view(B, L, -1)
     return tanh_gaussian_log_prob(mu, log_std, batch["actions"]), mu, log_std
-
-
-def masked_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-    """Mean of x [B, L] over the valid steps (m [B, L] float)."""
-    return (x * m).sum() / m.sum().clamp(min=1.0)
 
 
 def ppo_update_step(model, ref_model, value_net, optimizer, kappa_optimizer, value_optimizer, batch: dict,
@@ -585,9 +569,7 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
-    os.makedirs(args.run_dir, exist_ok=True)
-    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
-    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+    run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
 
     # ALGO LOGIC: the pretrained policy, its fixed state statistics, the value network, optimizers
     model, pre = load_checkpoint(ckpt_file, device)
@@ -621,11 +603,11 @@ if __name__ == "__main__":
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
 
     replay: list[dict] = []  # FIFO of full trajectories
-    start_iter, env_steps, n_policy_updates = 0, 0, 0
+    env_steps, n_policy_updates = 0, 0
 
     # TRY NOT TO MODIFY: resume (replay, value net, optimizers, RNG and counters included)
-    if args.resume and os.path.exists(run_ckpt):
-        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+    start_iter, ck = run.start(rng, device)
+    if ck is not None:
         model.load_state_dict(ck["model_state"])
         ref_model.load_state_dict(ck["ref_model_state"])
         value_net.load_state_dict(ck["value_state"])
@@ -636,40 +618,7 @@ if __name__ == "__main__":
         apply_learning_rate(kappa_optimizer, args.kappa_lr)
         apply_learning_rate(value_optimizer, args.value_learning_rate)
         replay = ck["replay"]
-        start_iter, env_steps, n_policy_updates = ck["iteration"], ck["env_steps"], ck["n_policy_updates"]
-        rng.bit_generator.state = ck["numpy_rng"]
-        torch.set_rng_state(ck["torch_rng"])
-        print(f"resumed from {run_ckpt} at iteration {start_iter}")
-        if os.path.exists(metrics_path):
-            with open(metrics_path) as f:
-                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
-            with open(metrics_path, "w") as f:
-                f.writelines(kept)
-    elif os.path.exists(metrics_path):
-        os.remove(metrics_path)
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
-                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
-
-    def log(row: dict) -> None:
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        if args.track:
-            wandb.log(row, step=row["iteration"])
-
-    def save(iteration: int) -> None:
-        save_checkpoint(
-            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
-            eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
-            dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, args=asdict(args),
-            iteration=iteration, env_steps=env_steps, n_policy_updates=n_policy_updates,
-            ref_model_state=ref_model.state_dict(), value_state=value_net.state_dict(),
-            optimizer=optimizer.state_dict(), kappa_optimizer=kappa_optimizer.state_dict(),
-            value_optimizer=value_optimizer.state_dict(), replay=replay,
-            numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
-        )  # fmt: skip
+        env_steps, n_policy_updates = ck["env_steps"], ck["n_policy_updates"]
 
     if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
         returns = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
@@ -677,7 +626,7 @@ if __name__ == "__main__":
         check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
         score = float(spec.normalized_score(returns).mean())
         print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
-        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
+        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
 
     nan = float("nan")
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -744,7 +693,7 @@ if __name__ == "__main__":
                "rollout/return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/length": float(np.mean([t["length"] for t in new_trajs])),
                **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
-        log(row)
+        run.log(row)
         print(
             f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
             f"env_steps {env_steps}  rollout {row['rollout/return']:7.1f}  "
@@ -755,12 +704,19 @@ if __name__ == "__main__":
             f"time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
-            save(iteration)
-    print(f"checkpoint: {run_ckpt}")
+            run.save(
+                iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+                eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
+                dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, env_steps=env_steps,
+                n_policy_updates=n_policy_updates, ref_model_state=ref_model.state_dict(),
+                value_state=value_net.state_dict(), optimizer=optimizer.state_dict(),
+                kappa_optimizer=kappa_optimizer.state_dict(), value_optimizer=value_optimizer.state_dict(),
+                replay=replay,
+            )  # fmt: skip
+    print(f"checkpoint: {run.checkpoint}")
     if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
         video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.g_online,
                                args.c_online, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
                                device)  # fmt: skip
         print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
-    if args.track:
-        wandb.finish()
+    run.finish()

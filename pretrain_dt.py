@@ -37,19 +37,18 @@ import numpy as np
 import torch
 import tyro
 
-from common.checkpoint import check_finite, save_checkpoint
+from common.checkpoint import check_finite
 from common.datasets import SegmentBatcher, load_trajectories, state_mean_std
 from common.envs import DatasetError, get_spec
+from common.evaluation import evaluate
 from common.model import (
-    ContextWindow,
     DTConfig,
     build_model,
     build_optimizer,
     tanh_gaussian_entropy,
     tanh_gaussian_log_prob,
 )
-from common.runs import UserError, apply_learning_rate, check_args, prepare_run_dir, write_config
-from common.state import BatchEnv
+from common.runs import Run, UserError, apply_learning_rate, check_args, prepare_run_dir, write_config
 from common.video import record_episode
 
 # Per-dataset values. c_offline and n_batch: the paper's GRPO-DT table (Table "domain-specific");
@@ -226,34 +225,6 @@ def validate_args(args: Args) -> None:
         raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
 
 
-@torch.no_grad()
-def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device, bf16):
-    """Run n_episodes in parallel with the mean action, conditioned on target_return.
-
-    Returns (returns [n], lengths [n]). One batched forward per step for all episodes.
-    """
-    model.eval()
-    envs = BatchEnv(env_id, n_episodes)
-    obs = envs.reset(seed)
-    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n_episodes, float(target_return))
-    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
-    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
-    while envs.alive.any():
-        alive = np.flatnonzero(envs.alive)
-        action = window.act(model, deterministic=True, amp=bf16)[0].cpu().numpy()
-        window.push_action(alive, action[alive])
-        obs, reward, _, _ = envs.step(action)
-        returns[alive] += reward[alive]
-        lengths[alive] += 1
-        rtg[alive] -= reward[alive]
-        cont = alive[envs.alive[alive]]
-        if len(cont):
-            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
-    envs.close()
-    return returns, lengths
-
-
 def pretrain_step(model, optimizer, scheduler, temperature_optimizer, batch, target_entropy, grad_clip,
                   expectile: float = 0.99, where: str = "an update") -> dict:  # fmt: skip
     """One update of ODT's objective on a batch of segments (SegmentBatcher.sample); returns its statistics.
@@ -317,10 +288,9 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
-    os.makedirs(args.run_dir, exist_ok=True)
+    # metrics.jsonl, checkpoint.pt and wandb in args.run_dir; a fixed wandb id, so a resumed run continues its curve
+    run = Run(args, counter="update", wandb_id=os.path.basename(args.run_dir).replace("/", "_"))
     write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
-    ckpt_path = os.path.join(args.run_dir, "checkpoint.pt")
-    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
 
     # ALGO LOGIC: data statistics and model
     state_mean, state_std = state_mean_std(trajectories)  # fixed for the rest of the pipeline (ODT)
@@ -347,51 +317,21 @@ if __name__ == "__main__":
     target_entropy = -float(spec.act_dim)  # paper: rho = -dim(A)
 
     # TRY NOT TO MODIFY: resume from the last checkpoint
-    start_update = 0
-    if args.resume and os.path.exists(ckpt_path):
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+    start_update, ckpt = run.start(rng, device)
+    if ckpt is not None:
         saved_backbone = ckpt["model_config"].get("backbone", "dt")
         if saved_backbone != args.backbone:
-            sys.exit(f"error: {ckpt_path} holds a {saved_backbone} model, not --backbone {args.backbone}")
+            sys.exit(f"error: {run.checkpoint} holds a {saved_backbone} model, not --backbone {args.backbone}")
         model.load_state_dict(ckpt["model_state"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         temperature_optimizer.load_state_dict(ckpt["temperature_optimizer"])
         apply_learning_rate(optimizer, args.learning_rate, scheduler)  # this run's rates, not the saved ones
         apply_learning_rate(temperature_optimizer, args.temperature_lr)
-        rng.bit_generator.state = ckpt["numpy_rng"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        start_update = ckpt["update"]
-        print(f"resumed from {ckpt_path} at update {start_update}")
-        if os.path.exists(metrics_path):  # drop rows logged after that checkpoint
-            with open(metrics_path) as f:
-                rows = [r for r in f if json.loads(r)["update"] <= start_update]
-            with open(metrics_path, "w") as f:
-                f.writelines(rows)
-    elif os.path.exists(metrics_path):
-        os.remove(metrics_path)
-    if args.track:
-        import wandb
 
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            config=asdict(args),
-            name=os.path.basename(args.run_dir),
-            id=os.path.basename(args.run_dir).replace("/", "_"),
-            resume="allow",
-            dir=args.run_dir,
-        )
-
-    def log(row: dict) -> None:
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        if args.track:
-            wandb.log(row, step=row["update"])
-
-    def save(update: int) -> None:
-        save_checkpoint(
-            ckpt_path,
+    def save(update: int) -> None:  # on the save schedule, and at the end
+        run.save(
+            update,
             model,
             state_mean=state_mean,
             state_std=state_std,
@@ -400,14 +340,10 @@ if __name__ == "__main__":
             eval_context=args.eval_context,
             dataset=args.env_id,
             dataset_source=args.dataset_source,
-            args=asdict(args),
-            update=update,
             finished=update >= args.num_updates,
             optimizer=optimizer.state_dict(),
             scheduler=scheduler.state_dict(),
             temperature_optimizer=temperature_optimizer.state_dict(),
-            numpy_rng=rng.bit_generator.state,
-            torch_rng=torch.get_rng_state(),
         )
 
     def run_eval(update: int) -> None:
@@ -434,7 +370,7 @@ if __name__ == "__main__":
                         f"eval/normalized_score_std{suffix}": float(score.std()),
                         f"eval/return{suffix}": float(returns.mean()),
                         f"eval/length{suffix}": float(lengths.mean())})  # fmt: skip
-        log(row)
+        run.log(row)
 
     # ALGO LOGIC: the pretraining loop
     t_start = time.time()
@@ -452,7 +388,7 @@ if __name__ == "__main__":
                 f"temperature {stats['temperature']:.4f}  lr {scheduler.get_last_lr()[0]:.2e}  ({sps:.1f} updates/s)"
                 + (f"  return loss {stats['return_loss']:.4f}" if "return_loss" in stats else "")
             )
-            log({"update": done, **{f"train/{k}": v for k, v in stats.items()},
+            run.log({"update": done, **{f"train/{k}": v for k, v in stats.items()},
                  "train/lr": scheduler.get_last_lr()[0], "time/updates_per_s": sps})  # fmt: skip
         if done % args.eval_every == 0 and done != args.num_updates:
             run_eval(done)
@@ -462,11 +398,10 @@ if __name__ == "__main__":
     # TRY NOT TO MODIFY: final evaluation and checkpoint
     run_eval(args.num_updates)
     save(args.num_updates)
-    print(f"checkpoint: {ckpt_path}")
+    print(f"checkpoint: {run.checkpoint}")
     if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
         video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.eval_rtg,
                                args.eval_context, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
                                device)  # fmt: skip
         print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
-    if args.track:
-        wandb.finish()
+    run.finish()

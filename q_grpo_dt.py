@@ -34,7 +34,7 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Callable, Literal, Optional
+from typing import Literal, Optional
 
 # Set before torch loads libgomp: its idle threads then sleep instead of spinning on the cores that the
 # environments' physics threads step on between policy forwards (common/state.py, BatchEnv; measured in
@@ -43,18 +43,18 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from common.checkpoint import check_diverged, check_finite, load_checkpoint, save_checkpoint
+from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import check_dataset_file, download_d4rl, load_trajectories, returns_to_go
-from common.envs import DatasetError, get_spec
+from common.envs import DatasetError, get_spec, transform_reward
 from common.model import (
+    FORWARD_CHUNK,
     ContextWindow,
-    DecisionTransformer,
     action_variance,
     build_optimizer,
+    policy_on_windows,
     tanh_gaussian_entropy,
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
@@ -63,6 +63,7 @@ from common.model import (
 )
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
+    Run,
     UserError,
     apply_learning_rate,
     check_args,
@@ -71,6 +72,7 @@ from common.runs import (
     write_config,
 )
 from common.state import BatchEnv
+from common.td3 import TwinCritic, polyak_update, td3_target
 from common.video import record_episode
 
 # The paper's GRPO-DT table (appendix, Table "domain-specific"), one row per dataset name, as in
@@ -119,6 +121,9 @@ CRITIC_PRETRAIN_STEPS = {"hopper": 10_000, "walker2d": 20_000, "ant": 10_000, "d
 CRITIC_REPLAY_SIZE = {"mujoco": 1000, "adroit": 5000, "antmaze": 2000}
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
+# Bound on |log w| before exp, as grpo_dt.py and ppo_dt.py bound theirs (see grpo_dt.py's LOG_RATIO_BOUND): the
+# one-step log-ratio sums dim(A) terms and exp overflows float32 above 88.7 nats. Inside [-20, 20] nothing changes.
+LOG_RATIO_BOUND = 20.0
 # Divergence guard (docs/q_grpo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
 # Measured, iteration means of tiny runs: KL <= 3.5e-7, entropy >= 0.19 nats, ratio mean 1.00; at learning rate
 # 1e3: KL 2.9e11 to 1.9e20, entropy -8e5 to -7.6e8, ratio mean 0.5 then 0 from the 1st iteration on. A critic at
@@ -130,7 +135,6 @@ MIN_ENTROPY_PER_DIM = -20.0
 every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
 RATIO_MEAN_BOUNDS = (1e-2, 1e2)
 """mean ratio pi / pi_old over the updates' batches: 1 in expectation under pi_old for any pi"""
-FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds memory)
 
 
 @dataclass
@@ -296,77 +300,10 @@ def validate_args(args: Args) -> None:
 # ALGO LOGIC: the TD3 critic (ODT+TD3's conventions, REFERENCE.md section 2)
 
 
-def transform_reward(family: str, reward):
-    """ODT+TD3's reward transforms for the critic: hammer r/1000, pen and door r/100, AntMaze r-1.
-
-    MuJoCo rewards are used as they are. Only the critic sees transformed rewards; the RTG tokens
-    and the logged returns stay in raw units.
-    """
-    if family == "hammer":
-        return reward / 1000.0
-    if family in ("pen", "door"):
-        return reward / 100.0
-    if family == "antmaze":
-        return reward - 1.0
-    return reward
-
-
-class TwinCritic(nn.Module):
-    """Two Q(s, a) MLPs, hidden 256-256 ReLU; a parameter-free LayerNorm after each hidden Linear
-    where ``layer_norm`` (ODT+TD3: every environment except MuJoCo). s is the normalised state."""
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, layer_norm: bool):
-        super().__init__()
-
-        def q_net() -> nn.Sequential:
-            layers, width = [], obs_dim + act_dim
-            for _ in range(2):
-                layers.append(nn.Linear(width, hidden))
-                if layer_norm:
-                    layers.append(nn.LayerNorm(hidden, elementwise_affine=False))
-                layers.append(nn.ReLU())
-                width = hidden
-            layers.append(nn.Linear(width, 1))
-            return nn.Sequential(*layers)
-
-        self.q1, self.q2 = q_net(), q_net()
-
-    def forward(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """state [..., obs_dim], action [..., act_dim] -> (Q1, Q2), each [...]."""
-        x = torch.cat([state, action], dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
-
-
 def make_critic(env_id: str, hidden: int) -> TwinCritic:
     """The twin critic of a dataset: LayerNorm off on MuJoCo, on on Adroit and AntMaze."""
     spec = get_spec(env_id)
     return TwinCritic(spec.obs_dim, spec.act_dim, hidden, CRITIC_LAYER_NORM[spec.domain])
-
-
-@torch.no_grad()
-def td3_target(
-    critic_target: Callable, next_state, next_mean_action, reward, terminated, gamma: float, policy_noise: float,
-    noise_clip: float, noise: Optional[torch.Tensor] = None,
-) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-    """TD3's target y = r + gamma * (1 - terminated) * min(Q1', Q2')(s', a'), and a'.
-
-    a' = clip(pi_target(s') + clip(eps, -noise_clip, noise_clip), -1, 1), eps ~ N(0, policy_noise^2)
-    (target policy smoothing). ``noise`` (the unclipped eps) can be given; by default it is drawn.
-    Only termination stops bootstrapping; a time-limit truncation bootstraps (TD3, ODT+TD3).
-    Shapes: next_state [B, obs_dim], next_mean_action [B, act_dim], reward [B], terminated [B].
-    """
-    if noise is None:
-        noise = torch.randn_like(next_mean_action) * policy_noise
-    next_action = (next_mean_action + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
-    q1, q2 = critic_target(next_state, next_action)
-    return reward + gamma * (1.0 - terminated.float()) * torch.minimum(q1, q2), next_action
-
-
-@torch.no_grad()
-def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """theta_target <- (1 - tau) theta_target + tau theta_source, for every parameter."""
-    for t, s in zip(target.parameters(), source.parameters()):
-        t.mul_(1.0 - tau).add_(s, alpha=tau)
 
 
 def critic_step(critic, critic_target, critic_optimizer, batch: dict, gamma: float, policy_noise: float,
@@ -378,8 +315,8 @@ def critic_step(critic, critic_target, critic_optimizer, batch: dict, gamma: flo
     next_state [B, obs], next_mean_action [B, act] (the target policy's mean action at s'). Loss:
     MSE(Q1, y) + MSE(Q2, y), y = ``td3_target``. Returns the losses, mean Q1, and y [B].
     """
-    y, _ = td3_target(critic_target, batch["next_state"], batch["next_mean_action"], batch["reward"],
-                      batch["terminated"], gamma, policy_noise, noise_clip, noise)  # fmt: skip
+    y = td3_target(critic_target, batch["next_state"], batch["next_mean_action"], batch["reward"],
+                   batch["terminated"], gamma, policy_noise, noise_clip, noise)  # fmt: skip
     q1, q2 = critic(batch["state"], batch["action"])
     q1_loss, q2_loss = F.mse_loss(q1, y), F.mse_loss(q2, y)
     critic_optimizer.zero_grad(set_to_none=True)
@@ -524,7 +461,7 @@ def pretrain_critic(critic, critic_target, critic_optimizer, policy, flat: dict,
         batch["next_mean_action"] = next_action[torch.as_tensor(idx, device=device)]
         out = critic_step(critic, critic_target, critic_optimizer, batch, gamma, policy_noise, noise_clip,
                           where=f"critic pretraining step {step + 1}")  # fmt: skip
-        polyak_update(critic_target, critic, tau)
+        polyak_update(critic_target, critic, tau, lerp=False)
         if step >= steps - max(steps // 10, 1):
             for k in tail:
                 tail[k].append(out[k])
@@ -569,18 +506,6 @@ def clipped_objective(ratio, adv, clip_eps: float) -> tuple[torch.Tensor, torch.
     surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
     clipped = ((ratio - 1).abs() > clip_eps).float()
     return surrogate.mean(), clipped.mean()
-
-
-def policy_on_windows(model: DecisionTransformer, windows: dict, chunk: int = FORWARD_CHUNK):
-    """(mu, log_std) [N, act_dim] at the newest step of N stored context windows."""
-    mus, log_stds = [], []
-    for i in range(0, len(windows["states"]), chunk):
-        w = {k: v[i : i + chunk] for k, v in windows.items()}
-        mask = None if bool(w["mask"].all()) else w["mask"]
-        mu, log_std = model(w["states"], w["actions"], w["rtg"], w["timesteps"], mask)
-        mus.append(mu[:, -1])
-        log_stds.append(log_std[:, -1])
-    return torch.cat(mus), torch.cat(log_stds)
 
 
 @torch.no_grad()
@@ -725,7 +650,7 @@ def grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
     """
     mu, log_std = entry_policy(model, batch)  # [B, act_dim]
     logp = tanh_gaussian_log_prob(mu, log_std, batch["actions"])  # [B]
-    ratio = torch.exp(logp - batch["old_logp"])
+    ratio = torch.exp((logp - batch["old_logp"]).clamp(-LOG_RATIO_BOUND, LOG_RATIO_BOUND))  # [B], bounded log w
     surrogate, clip_frac = clipped_objective(ratio, batch["advantage"], clip_eps)
     with torch.no_grad():
         mu_ref, log_std_ref = entry_policy(ref_model, batch)
@@ -782,9 +707,7 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
-    os.makedirs(args.run_dir, exist_ok=True)
-    run_ckpt = os.path.join(args.run_dir, "checkpoint.pt")
-    metrics_path = os.path.join(args.run_dir, "metrics.jsonl")
+    run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
 
     # ALGO LOGIC: the pretrained policy, its targets, the critic, optimizers
     model, pre = load_checkpoint(ckpt_file, device)
@@ -818,11 +741,11 @@ if __name__ == "__main__":
                                        args.critic_replay_size)  # fmt: skip
     offline_flat = flatten_records(offline_records(offline, state_mean, state_std, args.rtg_scale, spec.family))
     del offline
-    start_iter, env_steps, n_policy_updates, n_critic_updates = 0, 0, 0, 0
+    env_steps, n_policy_updates, n_critic_updates = 0, 0, 0
 
     # TRY NOT TO MODIFY: resume (buffers, critic, targets, optimizers, RNG and counters included)
-    if args.resume and os.path.exists(run_ckpt):
-        ck = torch.load(run_ckpt, map_location=device, weights_only=False)
+    start_iter, ck = run.start(rng, device)
+    if ck is not None:
         model.load_state_dict(ck["model_state"])
         ref_model.load_state_dict(ck["ref_model_state"])
         policy_target.load_state_dict(ck["policy_target_state"])
@@ -835,43 +758,7 @@ if __name__ == "__main__":
         apply_learning_rate(kappa_optimizer, args.kappa_lr)
         apply_learning_rate(critic_optimizer, args.critic_lr)
         replay, sub_buffer, critic_replay = ck["replay"], ck["sub_buffer"], ck["critic_replay"]
-        start_iter, env_steps = ck["iteration"], ck["env_steps"]
-        n_policy_updates, n_critic_updates = ck["n_policy_updates"], ck["n_critic_updates"]
-        rng.bit_generator.state = ck["numpy_rng"]
-        torch.set_rng_state(ck["torch_rng"])
-        print(f"resumed from {run_ckpt} at iteration {start_iter}")
-        if os.path.exists(metrics_path):
-            with open(metrics_path) as f:
-                kept = [r for r in f if json.loads(r)["iteration"] <= start_iter]
-            with open(metrics_path, "w") as f:
-                f.writelines(kept)
-    elif os.path.exists(metrics_path):
-        os.remove(metrics_path)
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args),
-                   name=os.path.basename(args.run_dir), resume="allow", dir=args.run_dir)  # fmt: skip
-
-    def log(row: dict) -> None:
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        if args.track:
-            wandb.log(row, step=row["iteration"])
-
-    def save(iteration: int) -> None:
-        save_checkpoint(
-            run_ckpt, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
-            eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
-            dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, args=asdict(args),
-            iteration=iteration, env_steps=env_steps, n_policy_updates=n_policy_updates,
-            n_critic_updates=n_critic_updates, ref_model_state=ref_model.state_dict(),
-            policy_target_state=policy_target.state_dict(), critic_state=critic.state_dict(),
-            critic_target_state=critic_target.state_dict(), optimizer=optimizer.state_dict(),
-            kappa_optimizer=kappa_optimizer.state_dict(), critic_optimizer=critic_optimizer.state_dict(),
-            replay=replay, sub_buffer=sub_buffer, critic_replay=critic_replay, numpy_rng=rng.bit_generator.state,
-            torch_rng=torch.get_rng_state(),
-        )  # fmt: skip
+        env_steps, n_policy_updates, n_critic_updates = ck["env_steps"], ck["n_policy_updates"], ck["n_critic_updates"]
 
     def evaluate() -> np.ndarray:
         """eval_episodes in parallel with the mean action at g_online; returns the raw returns."""
@@ -908,8 +795,8 @@ if __name__ == "__main__":
         )
         print(f"critic pretrained on the offline data ({args.critic_pretrain_steps} steps, {time.time() - t0:.0f}s): "
               + "  ".join(f"{k} {v:.4f}" for k, v in row0.items()))  # fmt: skip
-        log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean()),
-             **row0})  # fmt: skip
+        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean()),
+                 **row0})  # fmt: skip
     del offline_flat
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -941,8 +828,8 @@ if __name__ == "__main__":
             out = critic_step(critic, critic_target, critic_optimizer, batch, args.critic_gamma, args.policy_noise,
                               args.noise_clip,
                               where=f"iteration {iteration}, critic step {n_critic_updates + 1}")  # fmt: skip
-            polyak_update(critic_target, critic, args.tau)
-            polyak_update(policy_target, model, args.tau)  # both targets follow at the critic's step rate
+            polyak_update(critic_target, critic, args.tau, lerp=False)
+            polyak_update(policy_target, model, args.tau, lerp=False)  # both targets follow at the critic's step rate
             n_critic_updates += 1
             for key in crit:
                 crit[key].append(out[key])
@@ -1006,7 +893,7 @@ if __name__ == "__main__":
                "rollout/full_return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
                "rollout/env_steps": int(steps), **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
-        log(row)
+        run.log(row)
         print(
             f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
             f"env_steps {env_steps}  q_loss {stats.get('critic/q1_loss', float('nan')):.3f}  "
@@ -1017,12 +904,21 @@ if __name__ == "__main__":
             f"time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
-            save(iteration)
-    print(f"checkpoint: {run_ckpt}")
+            run.save(
+                iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
+                eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
+                dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, env_steps=env_steps,
+                n_policy_updates=n_policy_updates, n_critic_updates=n_critic_updates,
+                ref_model_state=ref_model.state_dict(), policy_target_state=policy_target.state_dict(),
+                critic_state=critic.state_dict(), critic_target_state=critic_target.state_dict(),
+                optimizer=optimizer.state_dict(), kappa_optimizer=kappa_optimizer.state_dict(),
+                critic_optimizer=critic_optimizer.state_dict(), replay=replay, sub_buffer=sub_buffer,
+                critic_replay=critic_replay,
+            )  # fmt: skip
+    print(f"checkpoint: {run.checkpoint}")
     if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
         video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.g_online,
                                args.c_online, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
                                device)  # fmt: skip
         print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
-    if args.track:
-        wandb.finish()
+    run.finish()

@@ -654,31 +654,49 @@ class SegmentBatcher:
             timesteps  [B, K]          int64, step index within the trajectory
             mask       [B, K]          bool, True at real steps, False at the left padding
         """
-        K = self.context_len
-        traj = sample_trajectory_indices(self.lengths, batch_size, rng)  # [B]
-        length = self.lengths[traj]  # [B]
-        start = rng.integers(0, length)  # [B], uniform in [0, T-1]
-        n_real = np.minimum(K, length - start)  # [B], real steps in each segment
-        position = np.arange(K)[None, :]  # [1, K]
-        mask = position >= (K - n_real)[:, None]  # [B, K], padding on the left
-        # Row of the flat arrays for each position; padded positions point at row 0 and are zeroed after.
-        rows = self.offsets[traj, None] + start[:, None] + position - (K - n_real)[:, None]  # [B, K]
-        rows = np.where(mask, rows, 0)
-
-        def gather(array):
-            out = array[rows]  # [B, K, ...]
-            out[~mask] = 0
-            return torch.from_numpy(out).to(device)
-
-        return {
-            "states": gather(self.states),
-            "actions": gather(self.actions),
-            "rtg": gather(self.rtg)[..., None],  # [B, K, 1]
-            "rewards": gather(self.rewards),
-            "terminals": gather(self.terminals),
-            "timesteps": gather(self.timesteps).long(),
-            "mask": torch.from_numpy(mask).to(device),
+        flat = {
+            "lengths": self.lengths,
+            "offsets": self.offsets,
+            "states": self.states,
+            "actions": self.actions,
+            "rtg": self.rtg,
+            "rewards": self.rewards,
+            "terminals": self.terminals,
+            "timesteps": self.timesteps,
         }
+        return sample_segments(flat, self.context_len, batch_size, rng, device)
+
+
+def sample_segments(flat: dict, context_len: int, batch_size: int, rng: np.random.Generator, device="cpu") -> dict:
+    """``batch_size`` K-step segments of concatenated trajectories, drawn as ODT draws them (``SegmentBatcher``).
+
+    flat: ``lengths`` [n] and ``offsets`` [n] (first row of each trajectory), and any arrays [N, ...] of the
+    N = sum(lengths) concatenated steps. A trajectory is drawn with p proportional to its length, a start
+    uniformly in [0, T-1]; the real steps [start, min(start + K, T)) are right-aligned, so position K-1 is
+    always real. Returns every array gathered to [B, K, ...] with zeros at the left padding (``rtg`` as
+    [B, K, 1], ``timesteps`` as int64), and ``mask`` [B, K] bool, True at real steps.
+    """
+    K = context_len
+    traj = sample_trajectory_indices(flat["lengths"], batch_size, rng)  # [B]
+    length = flat["lengths"][traj]  # [B]
+    start = rng.integers(0, length)  # [B], uniform in [0, T-1]
+    n_real = np.minimum(K, length - start)  # [B], real steps in each segment
+    position = np.arange(K)[None, :]  # [1, K]
+    mask = position >= (K - n_real)[:, None]  # [B, K], padding on the left
+    # Row of the flat arrays for each position; padded positions point at row 0 and are zeroed after.
+    rows = flat["offsets"][traj, None] + start[:, None] + position - (K - n_real)[:, None]  # [B, K]
+    rows = np.where(mask, rows, 0)
+
+    def gather(array):
+        out = array[rows]  # [B, K, ...]
+        out[~mask] = 0
+        return torch.from_numpy(out).to(device)
+
+    batch = {key: gather(array) for key, array in flat.items() if key not in ("lengths", "offsets")}
+    batch["rtg"] = batch["rtg"][..., None]  # [B, K, 1]
+    batch["timesteps"] = batch["timesteps"].long()
+    batch["mask"] = torch.from_numpy(mask).to(device)
+    return batch
 
 
 # ---------------------------------------------------------------------------------------------------------------------

@@ -122,6 +122,26 @@ DATASETS: dict[str, DatasetSpec] = {
 }  # fmt: skip
 
 
+# The critic's reward transform of each family, from Yan et al.'s main.py (KaiYan289/RL_as_Vitamin_for_Online_
+# Decision_Transformers, ``_load_dataset`` and its ``TransformReward`` wrapper): HAMMER_REWARD_SCALE_CONST 1000,
+# PEN_REWARD_SCALE_CONST 100 (pen and door), MUJOCO_REWARD_SCALE_CONST 1; AntMaze rewards minus 1.
+REWARD_DIVISOR = {"hammer": 1000.0, "pen": 100.0, "door": 100.0}
+ANTMAZE_REWARD_SHIFT = 1.0
+
+
+def transform_reward(family: str, rewards):
+    """Yan et al.'s per-family reward transform: hammer r / 1000, pen and door r / 100, AntMaze r - 1, MuJoCo r.
+
+    ``rewards`` is a float or an array, returned in its own dtype (a float32 array stays float32); the
+    family is ``DatasetSpec.family``. Which quantities see transformed rewards is each script's choice.
+    """
+    if family in REWARD_DIVISOR:
+        return rewards / REWARD_DIVISOR[family]
+    if family == "antmaze":
+        return rewards - ANTMAZE_REWARD_SHIFT
+    return rewards
+
+
 class DatasetError(Exception):
     """A user mistake about data (unknown name, missing or malformed file, wrong dimensions).
 

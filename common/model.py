@@ -400,6 +400,36 @@ def tanh_gaussian_kl(mu_p, log_std_p, mu_q, log_std_q) -> torch.Tensor:
     return kl.sum(-1)
 
 
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of x [B, L] over the positions where mask [B, L] (bool or float) is set; 0 for an all-empty mask.
+
+    sum(x * m) / max(sum(m), 1): the clamp only acts on an empty mask (a float 0/1 mask with any set
+    position sums to >= 1), so every batch with a real step gets the plain masked mean.
+    """
+    m = mask.to(x.dtype)
+    return (x * m).sum() / m.sum().clamp(min=1.0)
+
+
+FORWARD_CHUNK = 4096  # rows per forward when scoring stored windows (bounds memory)
+
+
+def policy_on_windows(model: DecisionTransformer, windows: dict, chunk: int = FORWARD_CHUNK):
+    """(mu, log_std) [N, act_dim] at the newest step of N stored context windows.
+
+    windows: states [N, c, obs], actions [N, c, act], rtg [N, c, 1], timesteps [N, c], mask [N, c]
+    (``ContextWindow.get_rows`` stacked); scored ``chunk`` rows per forward, without a mask where
+    every position of the chunk is real.
+    """
+    mus, log_stds = [], []
+    for i in range(0, len(windows["states"]), chunk):
+        w = {k: v[i : i + chunk] for k, v in windows.items()}
+        mask = None if bool(w["mask"].all()) else w["mask"]
+        mu, log_std = model(w["states"], w["actions"], w["rtg"], w["timesteps"], mask)
+        mus.append(mu[:, -1])
+        log_stds.append(log_std[:, -1])
+    return torch.cat(mus), torch.cat(log_stds)
+
+
 # ---------------------------------------------------------------------------------------------
 # Batched inference for rollouts: one forward per environment step for all N environments.
 # ---------------------------------------------------------------------------------------------

@@ -119,7 +119,7 @@ def test_trained_critic_learns_q_and_the_upper_expectile_v():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        iql.polyak(target, critic, 0.05)
+        iql.polyak_update(target, critic, 0.05)
     with torch.no_grad():
         q1, q2 = critic(batch["states"], actions)
         v = critic.value(batch["states"][:, :1])
@@ -189,9 +189,9 @@ def test_actor_loss_combines_supervised_and_awr_terms_with_their_coefficients():
 def test_polyak_update():
     target, source = nn.Linear(2, 1), nn.Linear(2, 1)
     nn.init.zeros_(target.weight), nn.init.ones_(source.weight)
-    iql.polyak(target, source, 0.005)
+    iql.polyak_update(target, source, 0.005)
     np.testing.assert_allclose(target.weight.detach().numpy(), 0.005)
-    iql.polyak(target, source, 0.005)
+    iql.polyak_update(target, source, 0.005)
     np.testing.assert_allclose(target.weight.detach().numpy(), 1 - 0.995**2, rtol=1e-6)
 
 
@@ -216,13 +216,16 @@ def test_critic_layer_norm_is_off_on_mujoco_and_parameter_free_elsewhere():
     assert len(lns) == 6 and all(m.weight is None for m in lns)  # 2 per MLP, no scale or shift
 
 
-def test_reward_transforms_per_family():
-    r = np.array([0.0, 1.0, 200.0], np.float32)
-    np.testing.assert_allclose(iql.reward_transform(r, "hammer-human-v1"), [0.0, 0.001, 0.2])
-    np.testing.assert_allclose(iql.reward_transform(r, "pen-cloned-v1"), [0.0, 0.01, 2.0])
-    np.testing.assert_allclose(iql.reward_transform(r, "door-human-v1"), [0.0, 0.01, 2.0])
-    np.testing.assert_allclose(iql.reward_transform(r, "antmaze-umaze-v2"), [-1.0, 0.0, 199.0])
-    np.testing.assert_allclose(iql.reward_transform(r, "walker2d-random-v2"), r)
+def test_the_critic_sees_the_familys_transformed_rewards_and_the_dt_the_raw_ones():
+    r = np.array([0.0, 1.0, 200.0])
+    traj = {"observations": np.zeros((3, 1)), "next_observations": np.zeros((3, 1)), "actions": np.zeros((3, 1)),
+            "rewards": r, "rtg": r[::-1].cumsum()[::-1], "terminals": np.zeros(3)}  # fmt: skip
+    for name, expected in (("hammer-human-v1", [0.0, 0.001, 0.2]), ("antmaze-umaze-v2", [-1.0, 0.0, 199.0]),
+                           ("walker2d-random-v2", r)):  # fmt: skip
+        flat = iql.flatten_replay([traj], np.zeros(1, np.float32), np.ones(1, np.float32), name)
+        np.testing.assert_allclose(flat["critic_rewards"], expected, rtol=1e-6)
+        assert flat["critic_rewards"].dtype == np.float32
+        np.testing.assert_allclose(flat["rtg"], [201.0, 201.0, 200.0])  # RTG tokens stay raw
 
 
 # ---- presets ----------------------------------------------------------------------------------------------------

@@ -54,43 +54,6 @@ def test_q_scored_groups_use_the_chosen_twin_and_store_pi_old():
     torch.testing.assert_close(logp, out["old_logp"])
 
 
-# ---- the TD3 target --------------------------------------------------------------------------------
-
-
-def test_td3_target_noise_clip_action_clip_min_of_twins_and_done_masking():
-    seen = {}
-
-    def critic(s, a):  # Q1 = 10 * sum(a) + s, Q2 = 10 * sum(a) + s + 1 for row 0, - 1 for row 1
-        seen["a"] = a.clone()
-        base = 10 * a.sum(-1) + s[:, 0]
-        return base, base + torch.tensor([1.0, -1.0])
-
-    next_state = torch.tensor([[1.0], [2.0]])
-    mean_action = torch.tensor([[0.9, 0.0], [-0.2, 0.1]])
-    noise = torch.tensor([[0.7, -0.1], [-0.8, 0.3]])  # clipped to +-0.5 -> [[0.5, -0.1], [-0.5, 0.3]]
-    reward = torch.tensor([1.0, 2.0])
-    y, a = q_grpo_dt.td3_target(critic, next_state, mean_action, reward, torch.tensor([False, False]), 0.9,
-                                0.2, 0.5, noise=noise)  # fmt: skip
-    # a' = clip(mean + clip(noise)): [[1.4 -> 1.0, -0.1], [-0.7, 0.4]]
-    torch.testing.assert_close(a, torch.tensor([[1.0, -0.1], [-0.7, 0.4]]))
-    torch.testing.assert_close(seen["a"], a)
-    # min of twins: row 0 Q1 = 9 + 1 = 10 (Q2 = 11); row 1 Q2 = -3 + 2 - 1 = -2 (Q1 = -1)
-    torch.testing.assert_close(y, torch.tensor([1.0 + 0.9 * 10.0, 2.0 + 0.9 * -2.0]))
-    # termination: no bootstrap, y = r
-    y_done, _ = q_grpo_dt.td3_target(critic, next_state, mean_action, reward, torch.tensor([True, False]), 0.9,
-                                     0.2, 0.5, noise=noise)  # fmt: skip
-    torch.testing.assert_close(y_done, torch.tensor([1.0, 2.0 + 0.9 * -2.0]))
-
-
-def test_td3_target_drawn_noise_stays_within_the_clip():
-    torch.manual_seed(0)
-    mean = torch.zeros(20000, 3)
-    _, a = q_grpo_dt.td3_target(lambda s, a: (a.sum(-1), a.sum(-1)), torch.zeros(20000, 1), mean,
-                                torch.zeros(20000), torch.zeros(20000, dtype=torch.bool), 0.99, 0.2, 0.5)  # fmt: skip
-    assert a.abs().max().item() == pytest.approx(0.5)  # 0.2 * N(0,1) reaches 2.5 sigma in 20000 * 3 draws
-    assert a.std().item() == pytest.approx(0.2, rel=0.05)
-
-
 def test_reward_transforms_per_family():
     r = np.array([100.0, -50.0])
     np.testing.assert_allclose(q_grpo_dt.transform_reward("hammer", r), [0.1, -0.05])
@@ -370,6 +333,18 @@ def test_grpo_policy_step_raises_the_log_prob_of_positive_advantage_actions():
         mu2, log_std2 = q_grpo_dt.entry_policy(model2, batch)
         change2 = (q_grpo_dt.tanh_gaussian_log_prob(mu2, log_std2, batch["actions"]) - batch["old_logp"]).numpy()
     assert float((adv * change2).sum()) < 0
+
+
+def test_grpo_policy_step_bounds_the_log_ratio_of_a_stale_entry():
+    """A stale entry 200 nats below: unbounded, exp overflows float32 (an inf loss stops the run); bounded at
+    LOG_RATIO_BOUND = 20 nats, as grpo_dt.py and ppo_dt.py bound theirs, its ratio is e^20 and the loss finite."""
+    model, ref, opt, kopt = make_policy()
+    batch = policy_batch(model)
+    batch["old_logp"] = batch["old_logp"].clone()
+    batch["old_logp"][1] -= 200.0  # advantage -1: min(w A, clip(w) A) = -e^20
+    out = q_grpo_dt.grpo_policy_step(model, ref, opt, kopt, batch, 0.2, 0.0, -2.0, 1e9)
+    assert np.isfinite(out["loss"])
+    assert out["ratio_mean"] == pytest.approx((5 + math.exp(q_grpo_dt.LOG_RATIO_BOUND)) / 6, rel=1e-4)
 
 
 # ---- end to end: runs, only full trajectories touch the env, resumes with the same numbers -----------------

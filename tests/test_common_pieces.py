@@ -1,0 +1,337 @@
+"""The pieces every script must agree on, one contract each (common/), and the copies kept in the scripts on purpose.
+
+Each shared function is checked against hand values or a hand-rolled loop; each copy a script keeps (CleanRL's
+choice: the script reads without opening common/) is held equal to its twin.
+"""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+import grpo_dt
+import iql
+import odt_td3
+import ppo_dt
+import q_grpo_dt
+from common.datasets import SegmentBatcher, sample_segments, sample_trajectory_indices
+from common.envs import DATASETS, make_env, transform_reward
+from common.evaluation import evaluate
+from common.model import DecisionTransformer, DTConfig, masked_mean, policy_on_windows, tanh_gaussian_mean_action
+from common.td3 import TwinCritic, polyak_update, td3_target
+
+ENV = "hopper-random-v2"
+
+
+def tiny_dt(seed: int, context: int, stochastic: bool = True) -> DecisionTransformer:
+    torch.manual_seed(seed)
+    cfg = DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=context, stochastic=stochastic)
+    return DecisionTransformer(cfg).eval()
+
+
+# ---- masked means ----------------------------------------------------------------------------------------------
+
+
+def test_masked_mean_hand_values_bool_and_float_masks_and_an_empty_mask():
+    x = torch.tensor([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    mask = torch.tensor([[False, True, True], [False, False, True]])
+    assert masked_mean(x, mask).item() == pytest.approx((2 + 3 + 6) / 3)
+    assert masked_mean(x, mask.float()).item() == masked_mean(x, mask).item()
+    assert masked_mean(x, torch.zeros_like(mask)).item() == 0.0  # no real step: 0, not NaN
+    # any real step: the plain masked mean, bitwise (the clamp at 1 does not act)
+    y = torch.randn(4, 7, generator=torch.Generator().manual_seed(0))
+    m = torch.rand(4, 7, generator=torch.Generator().manual_seed(1)) > 0.6
+    assert masked_mean(y, m).item() == ((y * m.float()).sum() / m.float().sum()).item()
+
+
+# ---- scoring stored windows with the policy --------------------------------------------------------------------
+
+
+def test_policy_on_windows_equals_one_forward_per_window_in_any_chunking():
+    model, c, n = tiny_dt(0, 4), 4, 7
+    g = torch.Generator().manual_seed(2)
+    windows = {"states": torch.randn(n, c, 11, generator=g), "actions": torch.rand(n, c, 3, generator=g) * 2 - 1,
+               "rtg": torch.randn(n, c, 1, generator=g), "timesteps": torch.arange(c).repeat(n, 1),
+               "mask": torch.ones(n, c, dtype=torch.bool)}  # fmt: skip
+    windows["mask"][:3, :2] = False  # three left-padded rows
+    mu, log_std = policy_on_windows(model, windows, chunk=3)
+    assert mu.shape == log_std.shape == (n, 3)
+    with torch.no_grad():
+        for i in range(n):
+            w = {k: v[i : i + 1] for k, v in windows.items()}
+            mask = None if bool(w["mask"].all()) else w["mask"]
+            mu_i, log_std_i = model(w["states"], w["actions"], w["rtg"], w["timesteps"], mask)
+            torch.testing.assert_close(mu[i], mu_i[0, -1], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(log_std[i], log_std_i[0, -1], rtol=1e-5, atol=1e-6)
+    mu_all, _ = policy_on_windows(model, windows)  # one chunk: the same values
+    torch.testing.assert_close(mu_all, mu, rtol=1e-5, atol=1e-6)
+    # the scripts score their stored windows with this one function
+    assert grpo_dt.policy_on_windows is ppo_dt.policy_on_windows is q_grpo_dt.policy_on_windows is policy_on_windows
+
+
+# ---- the mean-action evaluation --------------------------------------------------------------------------------
+
+
+def hand_rolled_episode(model, seed, target, context, mean, std, rtg_scale):
+    """One episode, one environment, the window built by hand from lists: (return, length)."""
+    env = make_env(ENV)
+    obs, _ = env.reset(seed=seed)
+    states, actions, tokens = [(obs - mean) / std], [], [target * rtg_scale]
+    rtg, total, t = float(target), 0.0, 0
+    while True:
+        k = min(context, len(states))
+        pad = context - k
+        s = np.zeros((context, 11), np.float32)
+        s[pad:] = np.array(states[-k:])
+        a = np.zeros((context, 3), np.float32)
+        a[pad : context - 1] = np.array(actions[-(k - 1) :]) if k > 1 else a[pad : context - 1]
+        r = np.zeros((context, 1), np.float32)
+        r[pad:, 0] = tokens[-k:]
+        ts = np.zeros(context, np.int64)
+        ts[pad:] = np.arange(t - k + 1, t + 1)
+        m = np.arange(context) >= pad
+        with torch.no_grad():
+            mu, _ = model(torch.as_tensor(s)[None], torch.as_tensor(a)[None], torch.as_tensor(r)[None],
+                          torch.as_tensor(ts)[None], None if m.all() else torch.as_tensor(m)[None])  # fmt: skip
+        action = tanh_gaussian_mean_action(mu[0, -1]).numpy()
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total += reward
+        t += 1
+        if terminated or truncated:
+            env.close()
+            return total, t
+        rtg -= reward
+        actions.append(action)
+        states.append((obs - mean) / std)
+        tokens.append(rtg * rtg_scale)
+
+
+@pytest.mark.parametrize("context", [1, 3])
+def test_evaluate_equals_a_hand_rolled_loop_per_episode(context):
+    model = tiny_dt(1, context)
+    mean, std = np.linspace(-0.5, 0.5, 11).astype(np.float32), np.linspace(0.5, 2.0, 11).astype(np.float32)
+    returns, lengths = evaluate(model, ENV, 3, 3600.0, context, mean, std, 1e-3, 10_000, "cpu")
+    for i in range(3):
+        ret, length = hand_rolled_episode(model, 10_000 + i, 3600.0, context, mean, std, 1e-3)
+        assert lengths[i] == length
+        assert returns[i] == pytest.approx(ret, rel=1e-6)
+    assert len(set(lengths.tolist())) > 1 or len(set(returns.tolist())) > 1  # the seeds give different episodes
+
+
+def test_the_scripts_own_evaluations_score_as_the_shared_one():
+    """GRPO-DT, PPO-DT, Q-guided GRPO-DT and ODT(+TD3) evaluate through their own rollout code (the same steps as
+    their training rollouts); on one policy and seed they give the shared evaluation's returns and lengths."""
+    context, mean, std = 3, np.zeros(11, np.float32), np.ones(11, np.float32)
+    model = tiny_dt(4, context)
+    returns, lengths = evaluate(model, ENV, 3, 3600.0, context, mean, std, 1e-3, 10_000, "cpu")
+    g_returns, g_steps = grpo_dt.evaluate(model, ENV, 3, 3600.0, context, mean, std, 1e-3, 10_000, "cpu", False)
+    np.testing.assert_allclose(g_returns, returns, rtol=1e-9)
+    assert g_steps == lengths.sum()
+    p_returns = ppo_dt.evaluate(model, ENV, 3, 3600.0, context, mean, std, 1e-3, 10_000, "cpu", False)
+    np.testing.assert_allclose(p_returns, returns, rtol=1e-9)
+    episodes, _ = q_grpo_dt.run_episodes(model, ENV, 3, 10_000, 3600.0, context, mean, std, 1e-3, "cpu",
+                                         deterministic=True)  # fmt: skip
+    np.testing.assert_allclose([e["return"] for e in episodes], returns, rtol=1e-9)
+    assert [e["length"] for e in episodes] == lengths.tolist()
+    # ODT(+TD3) sums float32 rewards; on MuJoCo its reward transform is the identity
+    o_returns, o_lengths = odt_td3.evaluate(model, ENV, 3, 3600.0, context, mean, std, 1e-3, 10_000, "cpu")
+    np.testing.assert_allclose(o_returns, returns, rtol=1e-6)
+    assert o_lengths.tolist() == lengths.tolist()
+    d_returns, d_lengths = evaluate(tiny_dt(5, context, stochastic=False), ENV, 2, 3600.0, context, mean, std, 1e-3,
+                                    10_000, "cpu")  # fmt: skip
+    o_returns, o_lengths = odt_td3.evaluate(tiny_dt(5, context, stochastic=False), ENV, 2, 3600.0, context, mean,
+                                            std, 1e-3, 10_000, "cpu")  # fmt: skip
+    np.testing.assert_allclose(o_returns, d_returns, rtol=1e-6)
+    assert o_lengths.tolist() == d_lengths.tolist()
+    assert iql.evaluate is evaluate  # IQL and pretraining call the shared one itself
+    import pretrain_dt
+
+    assert pretrain_dt.evaluate is evaluate
+
+
+# ---- the reward transform --------------------------------------------------------------------------------------
+
+
+def test_transform_reward_per_family_keeps_the_dtype():
+    r = np.array([0.0, 1.0, 200.0], np.float32)
+    expected = {"hammer": [0.0, 0.001, 0.2], "pen": [0.0, 0.01, 2.0], "door": [0.0, 0.01, 2.0],
+                "antmaze": [-1.0, 0.0, 199.0]}  # fmt: skip
+    for family in {spec.family for spec in DATASETS.values()}:
+        out = transform_reward(family, r)
+        np.testing.assert_allclose(out, expected.get(family, r), rtol=1e-7)
+        assert out.dtype == np.float32
+    assert transform_reward("hammer", 50.0) == 0.05  # floats too
+    # the scripts: ODT+TD3 transforms float32 rewards (as its data are), Q-guided GRPO-DT the rewards as given
+    np.testing.assert_array_equal(odt_td3.reward_transform(np.float64(r), "hammer-human-v1"), r / np.float32(1000))
+    assert q_grpo_dt.transform_reward is transform_reward
+
+
+# ---- segment sampling ------------------------------------------------------------------------------------------
+
+
+def flat_arrays(lengths, seed):
+    rng = np.random.default_rng(seed)
+    n = int(sum(lengths))
+    return {"lengths": np.array(lengths), "offsets": np.concatenate([[0], np.cumsum(lengths)[:-1]]),
+            "states": rng.normal(size=(n, 2)).astype(np.float32), "rtg": rng.normal(size=n).astype(np.float32),
+            "critic_rewards": rng.normal(size=n).astype(np.float32),
+            "terminals": (rng.random(n) < 0.1).astype(np.float32), "timesteps": np.concatenate(
+                [np.arange(t) for t in lengths])}  # fmt: skip
+
+
+def test_sample_segments_equals_a_per_row_loop_with_the_same_draws():
+    flat, K, B = flat_arrays([3, 7, 12], 0), 5, 64
+    batch = sample_segments(flat, K, B, np.random.default_rng(7), "cpu")
+    rng = np.random.default_rng(7)  # the same draws, in ODT's order: trajectories, then starts
+    traj = sample_trajectory_indices(flat["lengths"], B, rng)
+    start = rng.integers(0, flat["lengths"][traj])
+    assert set(batch) == {"states", "rtg", "critic_rewards", "terminals", "timesteps", "mask"}
+    assert batch["rtg"].shape == (B, K, 1) and batch["timesteps"].dtype == torch.int64
+    for b in range(B):
+        first = flat["offsets"][traj[b]] + start[b]
+        last = flat["offsets"][traj[b]] + min(start[b] + K, flat["lengths"][traj[b]])
+        n_real = last - first
+        assert batch["mask"][b].tolist() == [False] * (K - n_real) + [True] * n_real
+        for key in ("states", "critic_rewards", "terminals", "timesteps"):
+            expected = np.zeros((K, *flat[key].shape[1:]), flat[key].dtype)
+            expected[K - n_real :] = flat[key][first:last]
+            np.testing.assert_array_equal(batch[key][b].numpy(), expected)
+        np.testing.assert_array_equal(batch["rtg"][b, K - n_real :, 0].numpy(), flat["rtg"][first:last])
+        assert not batch["rtg"][b, : K - n_real].any()
+
+
+def test_segment_batcher_draws_what_sample_segments_draws_and_the_scripts_use_it():
+    rng = np.random.default_rng(3)
+    trajectories = [{"observations": rng.normal(size=(t, 2)), "actions": rng.uniform(-1, 1, (t, 1)),
+                     "rewards": rng.normal(size=t), "terminals": np.arange(t) == t - 1} for t in (4, 9, 6)]  # fmt: skip
+    mean, std = np.array([0.1, -0.2]), np.array([1.5, 0.5])
+    batcher = SegmentBatcher(trajectories, 4, 0.5, mean, std)
+    batch = batcher.sample(32, np.random.default_rng(11))
+    flat = {"lengths": batcher.lengths, "offsets": batcher.offsets, "states": batcher.states, "rtg": batcher.rtg,
+            "timesteps": batcher.timesteps}  # fmt: skip
+    again = sample_segments(flat, 4, 32, np.random.default_rng(11))
+    for key in again:
+        torch.testing.assert_close(batch[key], again[key], rtol=0, atol=0)
+    assert batch["rtg"][:, -1, 0].abs().sum() > 0  # the RTG reaches the batch
+    assert odt_td3.sample_segments is iql.sample_segments is sample_segments
+
+
+# ---- TD3: the target and Polyak averaging ----------------------------------------------------------------------
+
+
+class HandTwin(nn.Module):
+    def forward(self, s, a):  # Q1 = 10 a, Q2 = 10 a + s: the min is Q1 where s > 0
+        q = 10.0 * a.sum(-1)
+        return q, q + s.sum(-1)
+
+
+def test_td3_target_hand_values_noise_clip_action_clip_min_of_twins_and_done():
+    next_states = torch.tensor([[1.0], [-1.0], [1.0], [1.0]])
+    next_actions = torch.tensor([[0.0], [0.0], [0.95], [0.0]])
+    noise = torch.tensor([[10.0], [0.5], [1.0], [-10.0]])  # 0.2 * noise: 2 -> clip 0.5, 0.1, 0.2, -2 -> -0.5
+    rewards = torch.ones(4)
+    done = torch.tensor([False, False, False, True])
+    y = td3_target(HandTwin(), next_states, next_actions, rewards, done, 0.9, 0.2, 0.5, noise)
+    # row 0: a' = 0.5, min(5, 6) -> 1 + 4.5; row 1: a' = 0.1, min(1, 0) = 0 -> 1;
+    # row 2: a' = clip(0.95 + 0.2) = 1, min(10, 11) -> 1 + 9; row 3: terminal -> r
+    torch.testing.assert_close(y, torch.tensor([5.5, 1.0, 10.0, 1.0]))
+    torch.testing.assert_close(td3_target(HandTwin(), next_states, next_actions, rewards, done.float(), 0.9, 0.2, 0.5,
+                                          noise), y)  # 0/1 float flags: the same  # fmt: skip
+    # drawn noise: sigma * N(0, 1), clipped to +-noise_clip
+    torch.manual_seed(0)
+    seen = {}
+
+    def critic(s, a):
+        seen["a"] = a
+        return a.sum(-1), a.sum(-1)
+
+    td3_target(critic, torch.zeros(20000, 1), torch.zeros(20000, 3), torch.zeros(20000),
+               torch.zeros(20000, dtype=torch.bool), 0.99, 0.2, 0.5)  # fmt: skip
+    assert seen["a"].abs().max().item() == pytest.approx(0.5)  # 0.2 * N(0, 1) passes 2.5 sigma in 60000 draws
+    assert seen["a"].std().item() == pytest.approx(0.2, rel=0.05)
+    assert odt_td3.td3_target is q_grpo_dt.td3_target is td3_target
+
+
+def test_twin_critic_is_two_independent_mlps_with_an_optional_parameter_free_layer_norm():
+    torch.manual_seed(0)
+    critic = TwinCritic(2, 1, 8, layer_norm=True)
+    norms = [m for m in critic.modules() if isinstance(m, nn.LayerNorm)]
+    assert len(norms) == 4 and all(m.weight is None for m in norms)  # 2 per MLP, no scale or shift
+    s, a = torch.randn(5, 2), torch.randn(5, 1)
+    q1, q2 = critic(s, a)
+    assert q1.shape == q2.shape == (5,) and not torch.equal(q1, q2)
+    torch.testing.assert_close(q1, critic.q1(torch.cat([s, a], -1))[:, 0])
+    assert not any(isinstance(m, nn.LayerNorm) for m in TwinCritic(2, 1, 8).modules())
+    assert odt_td3.TwinCritic is q_grpo_dt.TwinCritic is TwinCritic
+
+
+def test_polyak_update_tau_0_1_and_a_hand_value():
+    def pair():
+        target, source = nn.Linear(2, 1), nn.Linear(2, 1)
+        with torch.no_grad():
+            target.weight.copy_(torch.tensor([[1.0, 2.0]]))
+            target.bias.fill_(4.0)
+            source.weight.copy_(torch.tensor([[3.0, -2.0]]))
+            source.bias.fill_(0.0)
+        return target, source
+
+    target, source = pair()
+    polyak_update(target, source, 0.0)
+    assert target.weight.tolist() == [[1.0, 2.0]] and target.bias.tolist() == [4.0]
+    polyak_update(target, source, 1.0)
+    assert target.weight.tolist() == [[3.0, -2.0]] and target.bias.tolist() == [0.0]
+    for lerp in (True, False):  # both roundings of the update: the same hand value
+        target, source = pair()
+        polyak_update(target, source, 0.25, lerp=lerp)  # 0.75 t + 0.25 s
+        assert target.weight.tolist() == [[1.5, 1.0]] and target.bias.tolist() == [3.0]
+        polyak_update(target, source, 1.0, lerp=lerp)
+        assert target.weight.tolist() == [[3.0, -2.0]]
+    torch.manual_seed(0)
+    a, b = nn.Linear(50, 50), nn.Linear(50, 50)
+    c = copy.deepcopy(a)
+    polyak_update(a, b, 0.005)
+    polyak_update(c, b, 0.005, lerp=False)
+    torch.testing.assert_close(a.weight, c.weight, rtol=1e-6, atol=1e-7)  # equal but for the last bits
+    assert odt_td3.polyak_update is iql.polyak_update is q_grpo_dt.polyak_update is polyak_update
+
+
+# ---- copies kept on purpose ------------------------------------------------------------------------------------
+
+
+def test_q_grpo_dt_keeps_grpo_dts_group_advantage_active_sampling_and_fifo():
+    """Q-guided GRPO-DT keeps its own copy of GRPO-DT's Eq. (normalization), Delta_r filter, active sampling and
+    FIFO, so that it reads alone; the copies must give the same values."""
+    rng = np.random.default_rng(0)
+    rewards = rng.normal(size=(5, 4)) * 10
+    rewards[2] = 3.0  # a group with zero spread
+    for delta_r in (0.0, 2.0):
+        a, keep = grpo_dt.group_advantages(rewards, delta_r)
+        qa, qkeep = q_grpo_dt.group_advantages(rewards, delta_r)
+        np.testing.assert_array_equal(a, qa)
+        np.testing.assert_array_equal(keep, qkeep)
+    variance = rng.random((9, 3))
+    np.testing.assert_array_equal(grpo_dt.active_sampling_probs(variance), q_grpo_dt.active_sampling_probs(variance))
+    new = {"x": torch.arange(6.0)}
+    buf = grpo_dt.append_fifo(grpo_dt.append_fifo(None, new, 4), new, 4)
+    qbuf = q_grpo_dt.append_fifo(q_grpo_dt.append_fifo(None, new, 4), new, 4)
+    assert buf["x"].tolist() == qbuf["x"].tolist() == [2.0, 3.0, 4.0, 5.0]
+    # the one-step clipped surrogate is GRPO-DT's sequence-level one with sub-trajectories of one step
+    ratio, adv = torch.tensor([0.5, 1.1, 1.5, 0.9]), torch.tensor([1.0, -1.0, 2.0, -0.5])
+    s, f = q_grpo_dt.clipped_objective(ratio, adv, 0.2)
+    gs, gf = grpo_dt.clipped_objective(ratio, adv, 0.2, torch.ones(4, 1, dtype=torch.bool))
+    assert (s.item(), f.item()) == (gs.item(), gf.item())
+
+
+def test_iql_keeps_odt_td3s_replay_helpers():
+    """IQL and ODT+TD3 each keep ODT's replay (hindsight relabel, seeding by return, FIFO, next observations)."""
+    rng = np.random.default_rng(1)
+    trajs = [{"observations": rng.normal(size=(t, 2)), "rewards": rng.normal(size=t)} for t in (3, 5, 4, 6)]
+    for t in trajs:
+        a, b = odt_td3.hindsight_relabel(dict(t), 0.5), iql.hindsight_relabel(dict(t), 0.5)
+        np.testing.assert_array_equal(a["rtg"], b["rtg"])
+        a, b = odt_td3.with_next_observations(dict(t)), iql.with_next_observations(dict(t))
+        np.testing.assert_array_equal(a["next_observations"], b["next_observations"])
+    assert [id(t) for t in odt_td3.seed_replay(trajs, 3)] == [id(t) for t in iql.seed_replay(trajs, 3)]
+    assert odt_td3.push_fifo([1, 2, 3], [4, 5], 4) == iql.push_fifo([1, 2, 3], [4, 5], 4) == [2, 3, 4, 5]
