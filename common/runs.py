@@ -1,8 +1,9 @@
 """Run directories and argument checks, the same in every script.
 
 A run directory (``--run-dir``) holds what a script writes: ``config.json`` (the resolved
-arguments the run uses), ``metrics.jsonl`` and ``checkpoint.pt``. The rules, checked before any
-work so that a mistake costs nothing and deletes nothing:
+arguments the run uses), ``metrics.jsonl`` and ``checkpoint.pt``; ``Run`` writes the last two (and
+wandb) the same way in every script's loop. The rules, checked before any work so that a mistake
+costs nothing and deletes nothing:
 
 - a new run refuses a directory that already holds a run: pass ``--resume`` to continue it, another
   ``--run-dir``, or ``--overwrite``, which deletes exactly those files (and says so);
@@ -44,7 +45,7 @@ from typing import Iterable, Optional
 
 import torch
 
-from common.checkpoint import checkpoint_problem, last_saved
+from common.checkpoint import checkpoint_problem, last_saved, save_checkpoint
 
 RUN_FILES = ("config.json", "metrics.jsonl", "checkpoint.pt", "checkpoint.pt.tmp")
 """What a script writes into its run directory; ``--overwrite`` deletes these and nothing else."""
@@ -284,6 +285,83 @@ def write_config(args, script: Optional[str] = None) -> None:
     """
     with open(os.path.join(args.run_dir, "config.json"), "w") as f:
         json.dump({"script": script or script_name(), **asdict(args)}, f, indent=1)
+
+
+class Run:
+    """One run's bookkeeping in its directory, the same in every script's ``__main__``.
+
+    ``start`` resumes from ``checkpoint.pt`` (the RNG states restored, ``metrics.jsonl`` cut to the rows the
+    checkpoint covers) or starts afresh (an old ``metrics.jsonl`` removed), then opens wandb with ``--track``;
+    ``log`` appends a row to ``metrics.jsonl`` and to wandb; ``save`` writes the checkpoint (``save_checkpoint``
+    refuses NaN and inf, so the last good one stays); ``finish`` closes wandb. Made after ``prepare_run_dir``
+    has checked and locked the directory.
+
+    ``counter``: the loop counter that numbers rows and checkpoints ("iteration"; pretrain_dt.py counts "update").
+    ``wandb_id``: a fixed wandb run id (a resumed run then continues the same wandb run); None lets wandb pick one.
+    """
+
+    def __init__(self, args, counter: str = "iteration", wandb_id: Optional[str] = None):
+        self.args, self.counter, self.wandb_id = args, counter, wandb_id
+        self.checkpoint = os.path.join(args.run_dir, "checkpoint.pt")
+        self.metrics = os.path.join(args.run_dir, "metrics.jsonl")
+        self.rng = None  # the script's numpy Generator, given to start: saved with every checkpoint
+        self.wandb = None  # the wandb module once start opened a run (--track); nothing imports it otherwise
+        os.makedirs(args.run_dir, exist_ok=True)
+
+    def start(self, rng, device) -> tuple[int, Optional[dict]]:
+        """(the counter to continue from, the checkpoint to restore the rest from; None and 0 for a new run).
+
+        On resume ``rng`` and torch's global generator get the checkpoint's states back, and the rows logged after
+        the checkpoint (work it does not hold, done again now) are dropped from ``metrics.jsonl``.
+        """
+        self.rng, ckpt, start = rng, None, 0
+        if self.args.resume and os.path.exists(self.checkpoint):
+            ckpt = torch.load(self.checkpoint, map_location=device, weights_only=False)
+            rng.bit_generator.state = ckpt["numpy_rng"]
+            torch.set_rng_state(ckpt["torch_rng"])
+            start = ckpt[self.counter]
+            print(f"resumed from {self.checkpoint} at {self.counter} {start}")
+            if os.path.exists(self.metrics):
+                with open(self.metrics) as f:
+                    kept = [line for line in f if json.loads(line)[self.counter] <= start]
+                with open(self.metrics, "w") as f:
+                    f.writelines(kept)
+        elif os.path.exists(self.metrics):
+            os.remove(self.metrics)
+        if self.args.track:
+            import wandb
+
+            wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, config=asdict(self.args),
+                       name=os.path.basename(self.args.run_dir), id=self.wandb_id, resume="allow",
+                       dir=self.args.run_dir)  # fmt: skip
+            self.wandb = wandb
+        return start, ckpt
+
+    def rows(self) -> list[dict]:
+        """The rows in ``metrics.jsonl`` so far (after ``start``: those of this run's history it continues)."""
+        if not os.path.exists(self.metrics):
+            return []
+        with open(self.metrics) as f:
+            return [json.loads(line) for line in f]
+
+    def log(self, row: dict) -> None:
+        """Append ``row`` (numbered by its ``counter`` entry) to ``metrics.jsonl``, and to wandb with ``--track``."""
+        with open(self.metrics, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self.wandb is not None:
+            self.wandb.log(row, step=row[self.counter])
+
+    def save(self, count: int, model, **state) -> None:
+        """Write ``checkpoint.pt``: the model, ``state`` (what this script resumes from), the run's arguments, the
+        ``counter`` at ``count`` and both RNG states. Refuses non-finite values and leaves the file on disk as it
+        was (``NonFiniteError``); a failed write ends the run in one line (``SaveError``)."""
+        save_checkpoint(self.checkpoint, model, **state, args=asdict(self.args), **{self.counter: count},
+                        numpy_rng=self.rng.bit_generator.state, torch_rng=torch.get_rng_state())  # fmt: skip
+
+    def finish(self) -> None:
+        """Close the wandb run, if ``start`` opened one."""
+        if self.wandb is not None:
+            self.wandb.finish()
 
 
 def check_same_script(run_dir: str, script: str, config: dict) -> None:
