@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from helpers import NAMES
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -29,15 +30,6 @@ with warnings.catch_warnings():
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # AntMaze-v4 "out of date"
 torch.set_num_threads(1)  # a tiny model: on a shared 2-core CPU extra threads only contend
 
-NAMES = {
-    "hopper": "hopper-random-v2",
-    "walker2d": "walker2d-random-v2",
-    "ant": "ant-random-v2",
-    "door": "door-human-v1",
-    "hammer": "hammer-human-v1",
-    "pen": "pen-human-v1",
-    "antmaze": "antmaze-umaze-v2",
-}
 BATCHED = ("hopper", "walker2d", "ant")
 N_ENVS = 8
 STEPS = {"hopper": 300, "walker2d": 300, "ant": 200, "door": 60, "hammer": 60, "pen": 60, "antmaze": 60}

@@ -7,7 +7,6 @@ stand-in (only ``*-random-*`` names do), so the data is written with ``python -m
 D4RL's layout and passed with ``--dataset-path``; pretrain_dt.py's checkpoint is what the finetuning scripts load.
 """
 
-import json
 import math
 import os
 import subprocess
@@ -15,11 +14,11 @@ import sys
 
 import h5py
 import pytest
+from helpers import ROOT, isolated_env, metrics_rows
 
 from common.checkpoint import CheckpointPolicy, load_checkpoint
 from common.envs import get_spec, make_env
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NAMES = ("antmaze-umaze-v2", "pen-human-v1")
 DATA_STEPS = 300  # AntMaze: one 300-step episode cut by a time-out; Pen: three 100-step episodes
 PRETRAIN = ["--hidden-size", "16", "--n-layer", "1", "--n-head", "1", "--batch-size", "8", "--context", "4",
@@ -48,11 +47,6 @@ def run(script, args, env, module=False):
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
     assert out.returncode == 0, (script, args, out.stdout[-2000:], out.stderr[-3000:])
     return out
-
-
-def rows(run_dir):
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(r) for r in f]
 
 
 # D4RL's reference returns (REF_MIN_SCORE, REF_MAX_SCORE in d4rl/infos.py), written out here rather than read from
@@ -89,8 +83,7 @@ def pretrained(request, tmp_path_factory):
     """(name, environment variables, data file, pretrain_dt.py's run directory) for one dataset name."""
     name = request.param
     tmp = tmp_path_factory.mktemp(name)
-    env = dict(os.environ, PUREDT_CACHE_DIR=str(tmp / "cache"), D4RL_DATASET_DIR=str(tmp / "d4rl"),
-               MINARI_DATASETS_PATH=str(tmp / "minari"), OMP_NUM_THREADS="1")  # fmt: skip
+    env = isolated_env(tmp)
     data = tmp / f"{name}.hdf5"
     run("common.datasets", ["--env-id", name, "--out", str(data), "--n-steps", str(DATA_STEPS)], env, module=True)
     with h5py.File(data) as f:
@@ -106,8 +99,8 @@ def test_pretrain_dt(pretrained):
     assert ckpt["finished"] and ckpt["dataset"] == name and ckpt["update"] == 6
     assert ckpt["dataset_source"] == f"d4rl-hdf5:{data}"
     assert model.cfg.state_dim == get_spec(name).obs_dim and model.cfg.act_dim == get_spec(name).act_dim
-    assert [r["update"] for r in rows(run_dir) if "eval/normalized_score" in r] == [6]  # evaluated at the end
-    row = rows(run_dir)[-1]
+    assert [r["update"] for r in metrics_rows(run_dir) if "eval/normalized_score" in r] == [6]  # evaluated at the end
+    row = metrics_rows(run_dir)[-1]
     assert_valid_score(name, row)
     # The same episode again, outside the scripts' batched evaluation: the checkpoint as a one-env policy (mean action,
     # the checkpoint's eval RTG and context) in a plain environment from make_env, reset with the evaluation's seed.
@@ -133,13 +126,13 @@ def test_finetuning_script(pretrained, script, tmp_path):
     run(script, ["--env-id", name, "--pretrained-path", str(pre_dir / "checkpoint.pt"), "--iterations", "1",
                  "--eval-episodes", "1", "--run-dir", str(run_dir), "--no-cuda", *data_flags, *FINETUNE[script]],
         env)  # fmt: skip
-    r = rows(run_dir)
+    r = metrics_rows(run_dir)
     assert [x["iteration"] for x in r] == [0, 1]
     assert r[1]["env_steps"] > 0
     for row in r:
         assert_valid_score(name, row)
     # row 0 is the loaded policy scored as pretraining scored it (same seeds, mean action, same RTG)
-    pretrained_score = [x for x in rows(pre_dir) if "eval/normalized_score" in x][-1]["eval/normalized_score"]
+    pretrained_score = [x for x in metrics_rows(pre_dir) if "eval/normalized_score" in x][-1]["eval/normalized_score"]
     if script in SAME_EVAL_AS_PRETRAINING:
         assert r[0]["eval/normalized_score"] == pytest.approx(pretrained_score, rel=1e-6)
     model, ckpt = load_checkpoint(str(run_dir / "checkpoint.pt"))
@@ -152,7 +145,7 @@ def test_odt_td3(pretrained, mode, tmp_path):
     run_dir = tmp_path / mode
     run("odt_td3.py", ["--env-id", name, "--dataset-path", str(data), "--mode", mode, "--iterations", "1",
                        "--run-dir", str(run_dir), *ODT_TD3], env)  # fmt: skip
-    r = rows(run_dir)
+    r = metrics_rows(run_dir)
     assert [x["iteration"] for x in r] == [0, 1] and r[1]["env_steps"] > 0
     for row in r:
         assert_valid_score(name, row)

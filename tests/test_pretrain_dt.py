@@ -1,21 +1,19 @@
 """pretrain_dt.py end to end: generated data -> checkpoint -> finetuning script; errors; resume."""
 
-import json
-import os
 import subprocess
 import sys
 
 import h5py
+import helpers
 import numpy as np
 import pytest
 import torch
+from helpers import ROOT, isolated_env, metrics_rows
+from helpers import run_script as run
 
 from common.checkpoint import load_checkpoint, load_policy
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ["--hidden-size", "16", "--n-layer", "1", "--n-head", "1", "--batch-size", "8", "--context", "4",
-        "--generated-steps", "600", "--eval-every", "10", "--eval-episodes", "2", "--log-every", "5",
-        "--warmup-steps", "5", "--no-cuda"]  # fmt: skip
+TINY = [*helpers.TINY["pretrain_dt.py"], "--eval-every", "10", "--log-every", "5", "--no-cuda"]
 
 
 # Tiny settings for one iteration of each finetuning script that loads a pretrain_dt.py checkpoint
@@ -30,21 +28,9 @@ FINETUNE = {
 
 
 @pytest.fixture
-def cache(tmp_path, monkeypatch):
-    """Keep generated data and cached pretraining out of the user's cache."""
-    env = dict(os.environ, PUREDT_CACHE_DIR=str(tmp_path / "cache"), D4RL_DATASET_DIR=str(tmp_path / "d4rl"))
-    env["MINARI_DATASETS_PATH"] = str(tmp_path / "minari")
-    return env
-
-
-def run(script, args, env):
-    return subprocess.run([sys.executable, os.path.join(ROOT, script), *args], capture_output=True, text=True,
-                          cwd=ROOT, env=env)  # fmt: skip
-
-
-def rows(run_dir):
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(r) for r in f]
+def cache(tmp_path):
+    """Keep generated data and cached pretraining out of the user's cache: the scripts' environment variables."""
+    return isolated_env(tmp_path)
 
 
 def test_pretrain_checkpoint_holds_everything_and_loads_into_every_finetuning_script(tmp_path, cache):
@@ -61,7 +47,7 @@ def test_pretrain_checkpoint_holds_everything_and_loads_into_every_finetuning_sc
     assert ckpt["state_std"].min() > 0 and ckpt["state_mean"].shape == (11,)
     # the temperature is part of the weights and moved from its initial 0.1
     assert model.temperature.item() != pytest.approx(0.1, abs=1e-7)
-    r = rows(run_dir)
+    r = metrics_rows(run_dir)
     assert [x["update"] for x in r if "eval/normalized_score" in x] == [10, 20]
     assert r[-1]["eval/normalized_score"] == pytest.approx(
         100 * (r[-1]["eval/return"] + 20.272305) / (3234.3 + 20.272305)
@@ -91,7 +77,7 @@ def test_pretrain_checkpoint_holds_everything_and_loads_into_every_finetuning_sc
                            "--iterations", "1", "--eval-episodes", "2", "--run-dir", str(tmp_path / script),
                            "--no-cuda", *flags], cache)  # fmt: skip
         assert out.returncode == 0, (script, out.stderr[-3000:])
-        first, last = rows(tmp_path / script)[0], rows(tmp_path / script)[-1]
+        first, last = metrics_rows(tmp_path / script)[0], metrics_rows(tmp_path / script)[-1]
         assert last["iteration"] == 1, script
         # row 0: the loaded policy evaluated as pretraining evaluated it (same seeds, mean action, g_online)
         assert first["eval/normalized_score"] == pytest.approx(pretrained_score, rel=1e-6), script
@@ -111,8 +97,8 @@ def test_resume_continues_where_it_stopped(tmp_path, cache):
     b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model_state"]
     for k in a:  # same data order and RNG after the resume; float rounding only (MKL, see test_grpo_dt)
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
-    train_a = [x["train/nll"] for x in rows(tmp_path / "a") if "train/nll" in x]
-    train_b = [x["train/nll"] for x in rows(tmp_path / "b") if "train/nll" in x]
+    train_a = [x["train/nll"] for x in metrics_rows(tmp_path / "a") if "train/nll" in x]
+    train_b = [x["train/nll"] for x in metrics_rows(tmp_path / "b") if "train/nll" in x]
     assert train_a == pytest.approx(train_b, rel=1e-4)
 
 

@@ -3,13 +3,12 @@ two-pass inference, GRPO-DT on Reinformer rollouts (ratio 1 before an update, th
 head), checkpoints that record the backbone, and tiny end-to-end runs of both scripts with resume."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
+from helpers import HOPPER, TINY, isolated_env, metrics_rows
+from helpers import run_script as run
 
 import grpo_dt
 from common.checkpoint import load_checkpoint, save_checkpoint
@@ -17,7 +16,6 @@ from common.model import ContextWindow, DecisionTransformer, DTConfig, Reinforme
 from common.state import BatchEnv
 from pretrain_dt import expectile_loss
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 S, A, K = 11, 3, 4  # hopper's state and action sizes, a context of 4 steps
 
 
@@ -290,16 +288,10 @@ def test_checkpoint_records_the_backbone_and_rebuilds_it(tmp_path):
         build_model(DTConfig(S, A, backbone="gpt"))
 
 
-def run(script, args, env):
-    return subprocess.run([sys.executable, os.path.join(ROOT, script), *args], capture_output=True, text=True,
-                          cwd=ROOT, env=env)  # fmt: skip
-
-
 @pytest.fixture
 def cache(tmp_path):
-    env = dict(os.environ, PUREDT_CACHE_DIR=str(tmp_path / "cache"), D4RL_DATASET_DIR=str(tmp_path / "d4rl"))
-    env["MINARI_DATASETS_PATH"] = str(tmp_path / "minari")
-    return env
+    """The scripts' environment variables, every data folder under tmp_path."""
+    return isolated_env(tmp_path)
 
 
 def one_error_line(out):
@@ -360,14 +352,7 @@ TINY_PRE = [
     "10",
     "--no-cuda",
 ]
-TINY_GRPO = ["--env-id", "hopper-random-v2", "--backbone", "reinformer", "--n-traj-sample", "2",
-             "--n-reset-points", "2", "--group-size", "4", "--l-traj", "3", "--l-eval", "10", "--n-batch", "8",
-             "--n-updates", "2", "--eval-episodes", "2", "--delta-r", "0.0", "--no-cuda"]  # fmt: skip
-
-
-def rows(run_dir):
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(r) for r in f]
+TINY_GRPO = [*HOPPER, "--backbone", "reinformer", *TINY["grpo_dt.py"], "--no-cuda"]
 
 
 def test_end_to_end_pretraining_finetuning_and_resume(tmp_path, cache):
@@ -376,7 +361,7 @@ def test_end_to_end_pretraining_finetuning_and_resume(tmp_path, cache):
     assert out.returncode == 0, out.stderr[-3000:]
     model, ckpt = load_checkpoint(str(tmp_path / "pre" / "checkpoint.pt"))
     assert isinstance(model, Reinformer) and ckpt["args"]["context"] == 5 and ckpt["args"]["expectile"] == 0.99
-    losses = [r["train/return_loss"] for r in rows(tmp_path / "pre") if "train/return_loss" in r]
+    losses = [r["train/return_loss"] for r in metrics_rows(tmp_path / "pre") if "train/return_loss" in r]
     assert len(losses) == 4 and all(np.isfinite(losses))
     run("pretrain_dt.py", [*TINY_PRE, "--num-updates", "10", "--run-dir", str(tmp_path / "half")], cache)
     resumed = run("pretrain_dt.py", [*TINY_PRE, "--num-updates", "20", "--run-dir", str(tmp_path / "half"), "--resume"],
@@ -396,16 +381,16 @@ def test_end_to_end_pretraining_finetuning_and_resume(tmp_path, cache):
     pre = ["--pretrained-path", str(tmp_path / "pre" / "checkpoint.pt")]
     out = run("grpo_dt.py", [*TINY_GRPO, *pre, "--iterations", "3", "--run-dir", str(tmp_path / "full")], cache)
     assert out.returncode == 0, out.stderr[-3000:]
-    full = rows(tmp_path / "full")
+    full = metrics_rows(tmp_path / "full")
     assert [r["iteration"] for r in full] == [0, 1, 2, 3]
-    final_pre = [r for r in rows(tmp_path / "pre") if "eval/normalized_score" in r][-1]
+    final_pre = [r for r in metrics_rows(tmp_path / "pre") if "eval/normalized_score" in r][-1]
     assert full[0]["eval/normalized_score"] == pytest.approx(final_pre["eval/normalized_score"], rel=1e-6)
     assert all(np.isfinite(r["train/kl"]) for r in full[1:])
     assert abs(full[1]["train/ratio_mean"] - 1.0) < 0.2  # the first update starts from ratio 1 (tested exactly above)
     part = ["--run-dir", str(tmp_path / "part")]
     assert run("grpo_dt.py", [*TINY_GRPO, *pre, "--iterations", "2", "--save-every", "1", *part], cache).returncode == 0
     assert run("grpo_dt.py", [*TINY_GRPO, *pre, "--iterations", "3", "--resume", *part], cache).returncode == 0
-    for x, y in zip(full, rows(tmp_path / "part")):
+    for x, y in zip(full, metrics_rows(tmp_path / "part")):
         assert x["iteration"] == y["iteration"] and x["env_steps"] == y["env_steps"]
         assert x.get("rollout/full_return") == y.get("rollout/full_return")
         assert x["eval/normalized_score"] == pytest.approx(y["eval/normalized_score"], rel=1e-5)

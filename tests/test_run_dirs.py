@@ -14,53 +14,26 @@ import sys
 import time
 from dataclasses import dataclass
 
+import helpers
 import pytest
 import torch
+from helpers import HOPPER, ROOT, ok, one_line_error, run_script, script_env
 
 from common.runs import LOCK_FILE, UserError, apply_learning_rate, check_same_script, prepare_run_dir
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ("pretrain_dt.py", "grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py", "odt_td3.py")
 FINETUNING = ("grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py")
-# Tiny settings of each script, on generated hopper-random data or the conftest's tiny checkpoint.
-TINY = {
-    "pretrain_dt.py": ["--hidden-size", "16", "--n-layer", "1", "--n-head", "1", "--batch-size", "8", "--context", "4",
-                       "--generated-steps", "600", "--eval-every", "4", "--eval-episodes", "2", "--log-every", "2",
-                       "--warmup-steps", "5"],
-    "grpo_dt.py": ["--n-traj-sample", "2", "--n-reset-points", "2", "--group-size", "4", "--l-traj", "3", "--l-eval",
-                   "10", "--n-batch", "8", "--n-updates", "2", "--eval-episodes", "2", "--delta-r", "0.0"],
-    "ppo_dt.py": ["--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2", "--eval-episodes", "2",
-                  "--value-hidden", "16", "--c-online", "2"],
-    # the tiny checkpoint names no data file, so q_grpo_dt's critic data is a generated stand-in: keep it small
-    "q_grpo_dt.py": ["--generated-steps", "2000", "--n-traj-sample", "2", "--n-score-points", "2", "--group-size",
-                     "4", "--n-batch", "8", "--n-updates", "2", "--eval-episodes", "2", "--critic-steps", "5",
-                     "--critic-batch", "16", "--critic-hidden", "32", "--delta-r", "0.0", "--critic-pretrain-steps",
-                     "5"],
-    "odt_td3.py": ["--generated-steps", "2000", "--hidden-size", "16", "--n-layer", "1", "--n-head", "1",
-                   "--batch-size", "8", "--context", "5", "--pretrain-updates", "4", "--log-every", "2",
-                   "--actor-update-interval", "2", "--actor-steps", "2", "--eval-episodes", "2",
-                   "--min-env-steps", "40", "--replay-size", "50", "--warmup-steps", "10"],
-}  # fmt: skip
+TINY = {**helpers.TINY, "odt_td3.py": [*helpers.TINY["odt_td3.py"], "--actor-update-interval", "2"]}
 LENGTH = {"pretrain_dt.py": "--num-updates"}  # the others count --iterations
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One PUREDT_CACHE_DIR for this module (generated data made once), never the user's."""
-    return tmp_path_factory.mktemp("puredt_cache")
+def flags(script, extra, run_dir):
+    return [*HOPPER, *TINY[script], "--no-cuda", "--run-dir", str(run_dir), *extra]
 
 
 def run(script, extra, run_dir, cache, pretrained=None):
-    cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", "hopper-random-v2", *TINY[script], "--no-cuda"]
-    cmd += ["--run-dir", str(run_dir), *extra]
-    cmd += ["--pretrained-path", pretrained] if script in FINETUNING and pretrained else []
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
-    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
-
-
-def ok(out):
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
-    return out
+    pretraining = ["--pretrained-path", pretrained] if script in FINETUNING and pretrained else []
+    return run_script(script, [*flags(script, extra, run_dir), *pretraining], script_env(cache))
 
 
 def metrics(run_dir):
@@ -68,20 +41,12 @@ def metrics(run_dir):
         return [{k: v for k, v in json.loads(r).items() if not k.startswith("time/")} for r in f]
 
 
-def one_line_error(out):
-    """The run failed with exactly one line on stderr, no traceback; returns that line."""
-    assert out.returncode != 0, out.stdout[-2000:]
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
-    return lines[0]
-
-
 def files(run_dir):
     """{name: bytes} of everything in a run directory, to show that nothing changed."""
     return {name: (run_dir / name).read_bytes() for name in sorted(os.listdir(run_dir))}
 
 
-# ---- section 6: an interrupted + resumed run is the uninterrupted run, bitwise ---------------------
+# ---- an interrupted + resumed run is the uninterrupted run, bitwise ---------------------------------
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -114,7 +79,7 @@ def test_resume_is_bitwise_the_uninterrupted_run(script, tiny_checkpoint, tmp_pa
         assert gif[:6] == b"GIF89a" and gif.count(b"\x21\xf9\x04") >= 2  # graphic-control block: one per frame
 
 
-# ---- section 4: refusals, one line each, nothing lost ----------------------------------------------
+# ---- refusals, one line each, nothing lost ---------------------------------------------------------
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -339,10 +304,9 @@ def test_check_same_script_on_old_runs(tmp_path):
 
 def start(script, extra, run_dir, cache):
     """run() in the background: a Popen with pipes."""
-    cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", "hopper-random-v2", *TINY[script], "--no-cuda",
-           "--run-dir", str(run_dir), *extra]  # fmt: skip
-    env = {**os.environ, "PUREDT_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+    cmd = [sys.executable, os.path.join(ROOT, script), *flags(script, extra, run_dir)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            env=script_env(cache))  # fmt: skip
 
 
 def wait_for(condition, process, timeout=120.0):

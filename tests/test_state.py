@@ -10,6 +10,7 @@ import warnings
 import mujoco
 import numpy as np
 import pytest
+from helpers import NAMES
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -18,15 +19,6 @@ with warnings.catch_warnings():
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # AntMaze-v4 "out of date"
 
-NAMES = {
-    "hopper": "hopper-random-v2",
-    "walker2d": "walker2d-random-v2",
-    "ant": "ant-random-v2",
-    "door": "door-human-v1",
-    "hammer": "hammer-human-v1",
-    "pen": "pen-human-v1",
-    "antmaze": "antmaze-umaze-v2",
-}
 COMPARE_STEPS = 100
 PRE_STEPS_A = 20  # history of the env that is snapshotted
 PRE_STEPS_B = 7  # a different history for the env restored into
