@@ -9,7 +9,7 @@ We therefore require exact equality: after ``restore(env2, snap)`` into another 
 seed, other history) the same actions give identical observations, rewards and flags, checked
 with ``np.array_equal`` and ``==`` in ``tests/test_state.py``.
 
-What a snapshot holds (measured, REFERENCE.md section 4 and the tests):
+What a snapshot holds (measured in ``tests/test_state.py``, which also shows what a qpos/qvel-only restore loses):
 
 - ``mj_getState(mjSTATE_INTEGRATION)``: time, qpos, qvel, act, ``qacc_warmstart``, ctrl, applied
   forces, mocap, ... qpos/qvel alone are not enough: the constraint solver starts from the
