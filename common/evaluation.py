@@ -7,9 +7,13 @@ evaluation (the mean action at g_online, 10 episodes) and of ODT's ``evaluate_ep
 
 from __future__ import annotations
 
+import time
+from typing import Optional
+
 import numpy as np
 import torch
 
+from common.checkpoint import check_finite
 from common.model import ContextWindow
 from common.state import BatchEnv
 
@@ -43,3 +47,113 @@ def evaluate(model, env_id, n_episodes, target_return, context, state_mean, stat
             window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
     envs.close()
     return returns, lengths
+
+
+# The study's evaluation protocol (docs/pretrain_dt.md, "What the scripts lack for the study's protocol", items 1-3):
+# a second mean-action evaluation at a common context and target, and the score of the sampled policy. Neither
+# consumes a training RNG stream, so a run with them logs the same training values as one without.
+
+
+def check_protocol(protocol_context: Optional[int], protocol_rtg: Optional[float], model_context: int) -> Optional[str]:
+    """The one-line problem with --protocol-context / --protocol-rtg for a model of context K, or None."""
+    if (protocol_context is None) != (protocol_rtg is None):
+        return "--protocol-context and --protocol-rtg go together (the protocol's context and target return)"
+    if protocol_context is not None and not 1 <= protocol_context <= model_context:
+        return f"--protocol-context {protocol_context} is outside 1..{model_context}, the model's context K"
+    return None
+
+
+def eval_generator(seed: int, iteration: int, device) -> torch.Generator:
+    """A torch.Generator on ``device`` seeded from (seed, iteration) alone: no global RNG is read or advanced."""
+    state = np.random.SeedSequence([seed, iteration]).generate_state(1, dtype=np.uint64)[0]
+    return torch.Generator(device=device).manual_seed(int(state) >> 1)  # a non-negative 63-bit seed
+
+
+@torch.no_grad()
+def evaluate_sampled(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
+                     generator: torch.Generator, exploration_noise: Optional[float] = None, reward_fn=None,
+                     bf16: bool = False) -> tuple[np.ndarray, np.ndarray, float]:  # fmt: skip
+    """``evaluate`` with the policy as a script's rollouts act, every sample drawn from ``generator``.
+
+    A stochastic model samples its tanh-Gaussian; a deterministic one (``exploration_noise`` s) acts
+    clip(a + s * N(0, 1), -1, 1). ``reward_fn`` maps raw rewards to what the RTG token drops by (a script whose
+    rollouts condition on transformed rewards; default raw). Returns (raw returns [n], lengths [n], entropy):
+    the mean of -log pi(a) over the visited steps (for the noise: -log N(a - mean action; 0, s^2) before the clip).
+    """
+    model.eval()
+    envs = BatchEnv(env_id, n_episodes)
+    obs = envs.reset(seed)
+    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n_episodes, float(target_return))
+    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
+    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
+    neg_logp_sum, n_steps = 0.0, 0
+    while envs.alive.any():
+        alive = np.flatnonzero(envs.alive)
+        if model.cfg.stochastic:
+            action_t, logp, _, _ = window.act(model, deterministic=False, amp=bf16, generator=generator, rows=alive)
+        else:
+            mean_action = window.act(model, deterministic=True, amp=bf16, rows=alive)[0]
+            noise = torch.randn(mean_action.shape, generator=generator, device=mean_action.device)
+            action_t = (mean_action + exploration_noise * noise).clamp(-1.0, 1.0)
+            logp = (-0.5 * noise.pow(2) - np.log(exploration_noise) - 0.5 * np.log(2 * np.pi)).sum(-1)
+        neg_logp_sum -= float(logp.double().sum())
+        n_steps += len(alive)
+        action = np.zeros((n_episodes, envs.act_dim), dtype=np.float32)
+        action[alive] = action_t.cpu().numpy()
+        window.push_action(alive, action[alive])
+        obs, reward, _, _ = envs.step(action)
+        returns[alive] += reward[alive]
+        lengths[alive] += 1
+        rtg[alive] -= reward[alive] if reward_fn is None else reward_fn(reward[alive])
+        cont = alive[envs.alive[alive]]
+        if len(cont):
+            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
+    envs.close()
+    return returns, lengths, neg_logp_sum / max(n_steps, 1)
+
+
+def protocol_evaluations(model, env_id, normalized_score, n_episodes, seed, iteration, state_mean, state_std,
+                         rtg_scale, device, protocol_context: Optional[int] = None,
+                         protocol_rtg: Optional[float] = None, stochastic: Optional[tuple[int, float]] = None,
+                         exploration_noise: Optional[float] = None, reward_fn=None,
+                         bf16: bool = False) -> dict[str, float]:  # fmt: skip
+    """The protocol's metrics for one iteration: {} when neither is asked for.
+
+    ``seed`` is the native evaluation's first episode seed, so both evaluations see the same episodes.
+    With protocol_context C and protocol_rtg G (raw reward units): ``evaluate`` at (C, G), logged as
+    eval/protocol_score (+ _std), eval/protocol_return, eval/protocol_length, time/protocol_eval. With
+    ``stochastic`` = (the rollouts' context, their target): ``evaluate_sampled`` from a generator seeded by
+    (seed, iteration), logged as eval/stochastic_score (+ _std), eval/stochastic_entropy, time/stochastic_eval.
+    ``normalized_score`` maps raw returns to normalised scores (DatasetSpec.normalized_score). Runs under
+    no_grad, touches no global RNG (torch, numpy, random) and restores every module's train/eval mode.
+    """
+    if stochastic is not None and not model.cfg.stochastic and exploration_noise is None:
+        raise ValueError("a deterministic model's sampled evaluation needs its exploration_noise")
+    modes = [m.training for m in model.modules()]
+    out: dict[str, float] = {}
+    try:
+        if protocol_context is not None:
+            t0 = time.time()
+            returns, lengths = evaluate(model, env_id, n_episodes, protocol_rtg, protocol_context, state_mean,
+                                        state_std, rtg_scale, seed, device, bf16)  # fmt: skip
+            check_finite(f"iteration {iteration}", protocol_return=returns)
+            score = normalized_score(returns)
+            out.update({"eval/protocol_score": float(score.mean()), "eval/protocol_score_std": float(score.std()),
+                        "eval/protocol_return": float(returns.mean()), "eval/protocol_length": float(lengths.mean()),
+                        "time/protocol_eval": time.time() - t0})  # fmt: skip
+        if stochastic is not None:
+            t0 = time.time()
+            context, target_return = stochastic
+            returns, _, entropy = evaluate_sampled(
+                model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
+                eval_generator(seed, iteration, device), exploration_noise, reward_fn, bf16,
+            )  # fmt: skip
+            check_finite(f"iteration {iteration}", stochastic_return=returns, stochastic_entropy=entropy)
+            score = normalized_score(returns)
+            out.update({"eval/stochastic_score": float(score.mean()), "eval/stochastic_score_std": float(score.std()),
+                        "eval/stochastic_entropy": entropy, "time/stochastic_eval": time.time() - t0})  # fmt: skip
+    finally:
+        for m, mode in zip(model.modules(), modes):
+            m.training = mode
+    return out
