@@ -99,16 +99,11 @@ REPLAY_FACTOR = 4  # appendix: "the full-trajectory replay buffer stores 4 times
 ADV_EPS = 1e-8  # CleanRL's advantage normalisation: (A - mean) / (std + 1e-8)
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
-# Bound on |log w| before exp (issue 8, section 3; grpo_dt.py has the same bound with the argument):
-# inside [-20, 20] the clipped objective is unchanged, and beyond it only A < 0 with w > e^20 changes,
-# from an overflowing term that would swamp the clipped gradient norm to a constant with no gradient.
+# Bound on |log w| before exp (grpo_dt.py holds the same bound): inside [-20, 20] the clipped objective is
+# unchanged; beyond it only A < 0 with w > e^20 changes, from a term that overflows float32 to a constant.
 LOG_RATIO_BOUND = 20.0
-# Divergence guard (docs/ppo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
-# Measured, iteration means on hopper (dim(A) 3): its preset with a 128 x 3 DT (6 iterations) KL to the reference
-# <= 4.2e-5, entropy 2.03 to 2.04, ratio mean 1.00 to 1.01; the documented 60-iteration run entropy >= -0.4; tiny
-# runs KL <= 1.2e-5, entropy >= 0.4. At learning rate 1e3 (tiny run, AMD EPYC): KL 3.3e11 to 2.4e20, entropy
-# -5.4e5 to -1e9, ratio mean 0.38 to 1.2e8 from the 1st iteration on. The bounds (300, -60, [0.01, 100]) sit far
-# from both.
+# Divergence guard: a run can diverge without a NaN, and is then as lost. The bounds sit far from both the healthy
+# and the diverging runs measured in docs/ppo_dt.md, "Divergence guard".
 MAX_KL_PER_DIM = 100.0
 """KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
 MIN_ENTROPY_PER_DIM = -20.0
@@ -161,7 +156,7 @@ class Args:
     replay_size: Optional[int] = None
     """full-trajectory FIFO replay, in trajectories (paper: 4 * K_PPO)"""
     n_updates: int = 8
-    """optimizer steps per iteration, each on n_batch sub-trajectories (as GRPO-DT's '8 x 256', REFERENCE.md)"""
+    """optimizer steps per iteration, each on n_batch sub-trajectories (paper section 4: '8 x 256 gradient updates')"""
     n_batch: Optional[int] = None
     """sub-trajectories per optimizer step, trajectories drawn with p proportional to length (preset)"""
     c_train: Optional[int] = None
@@ -255,7 +250,7 @@ class ValueNetwork(nn.Module):
     """V(s) on normalised states: 2 hidden layers, SiLU (paper's common table), optional LayerNorm.
 
     The LayerNorm is parameter-free and sits after each hidden Linear, as in ODT+TD3's critic
-    (REFERENCE.md section 2), whose practice the paper follows on Adroit and AntMaze.
+    (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers), whose practice the paper follows on Adroit and AntMaze.
     """
 
     def __init__(self, state_dim: int, hidden: int, layer_norm: bool):
@@ -273,186 +268,6 @@ class ValueNetwork(nn.Module):
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         return self.net(states).squeeze(-1)  # [..., state_dim] -> [...]
-
-
-def compute_gae(rewards: np.ndarray, values: np.ndarray, next_value: float, terminated: bool, gamma: float,
-                lam: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Eq. (gae) for one trajectory: A_h = sum_l (gamma lam)^l (r_{h+l} + gamma V(s_{h+l+1}) - V(s_{h+l})).
-
-    rewards [T], values [T] = V(s_0..s_{T-1}); next_value = V(s_T) of the observation after the
-    last step. A trajectory cut by the time limit (truncated) bootstraps from next_value; one that
-    terminated has V = 0 after the terminal step. Returns (advantages [T], value targets A + V [T]).
-    """
-    T = len(rewards)
-    v_next = np.append(values[1:], 0.0 if terminated else next_value)  # V(s_{h+1}) for h = 0..T-1
-    deltas = rewards + gamma * v_next - values
-    adv = np.zeros(T, dtype=np.float64)
-    running = 0.0
-    for h in reversed(range(T)):
-        running = deltas[h] + gamma * lam * running
-        adv[h] = running
-    return adv, adv + values
-
-
-@torch.no_grad()
-def replay_gae(replay: list[dict], value_fn, gamma: float, lam: float) -> list[dict]:
-    """Algorithm 2 line 3: GAE for every step of every buffered trajectory with the current V.
-
-    value_fn maps raw observations [N, obs_dim] (numpy) to values [N] (numpy); all states of the
-    replay (and each trajectory's final next-observation) go through it in one call. Writes
-    ``advantages``, ``targets`` and ``values`` [T] into each trajectory and returns the replay.
-    """
-    obs = np.concatenate([np.concatenate([tr["obs"], tr["final_obs"][None]]) for tr in replay])
-    values = value_fn(obs)
-    start = 0
-    for tr in replay:
-        T = tr["length"]
-        v = values[start : start + T + 1]
-        start += T + 1
-        tr["values"] = v[:T]
-        tr["advantages"], tr["targets"] = compute_gae(tr["rewards"], v[:T], float(v[T]), tr["terminated"], gamma, lam)
-    return replay
-
-
-def sample_sub_trajectories(replay: list[dict], n_batch: int, length: int, rng: np.random.Generator) -> list:
-    """Algorithm 2 lines 4-5: n_batch trajectories with p(tau) = |tau| / sum |tau| (with replacement), and
-    one sub-trajectory of ``length`` consecutive steps from each, its start uniform over the valid
-    starts. Returns (trajectory index, start, stop) triples; a trajectory shorter than ``length`` is
-    taken whole (padded and masked later).
-    """
-    lengths = np.array([tr["length"] for tr in replay], dtype=np.float64)
-    picked = rng.choice(len(replay), size=n_batch, replace=True, p=lengths / lengths.sum())
-    out = []
-    for j in picked:
-        T = replay[j]["length"]
-        start = int(rng.integers(0, max(T - length, 0) + 1))
-        out.append((int(j), start, min(start + length, T)))
-    return out
-
-
-def gather_batch(replay: list[dict], picks: list, length: int, device) -> dict:
-    """Stack the picked sub-trajectories into padded tensors [B, L, ...] with a step mask [B, L]."""
-    B = len(picks)
-    first = replay[picks[0][0]]
-    fields = {k: np.zeros((B, length, *v.shape[1:]), dtype=v.dtype) for k, v in first["windows"].items()}
-    per_step = {k: np.zeros((B, length, *first[k].shape[1:]), dtype=np.float32)
-                for k in ("actions", "logp", "obs", "advantages", "targets")}  # fmt: skip
-    mask = np.zeros((B, length), dtype=bool)
-    for b, (j, start, stop) in enumerate(picks):
-        tr, n = replay[j], stop - start
-        for k in fields:
-            fields[k][b, :n] = tr["windows"][k][start:stop]
-        for k in per_step:
-            per_step[k][b, :n] = tr[k][start:stop]
-        mask[b, :n] = True
-    if not mask.all():  # padded steps get a valid one-step window so their (ignored) forward is finite
-        fields["mask"][~mask, -1] = True
-    batch = {f"w_{k}": torch.as_tensor(v, device=device) for k, v in fields.items()}  # [B, L, c, ...]
-    batch.update({k: torch.as_tensor(v, device=device) for k, v in per_step.items()})
-    batch["step_mask"] = torch.as_tensor(mask, device=device)
-    return batch
-
-
-def normalize_advantages(adv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Algorithm 2 line 5 (CleanRL): (A - mean) / (std + 1e-8) over the batch's valid steps; padding stays 0."""
-    valid = adv[mask]
-    std = valid.std() if valid.numel() > 1 else torch.ones((), dtype=adv.dtype, device=adv.device)
-    out = (adv - valid.mean()) / (std + ADV_EPS)
-    return torch.where(mask, out, torch.zeros_like(out))
-
-
-def ppo_clip_objective(logp_new, logp_old, adv, mask, clip_eps: float):
-    """Eq. (ppo_policy): token-level ratio w = exp(log pi - log pi_old), min(w A, clip(w, 1-eps, 1+eps) A).
-
-    logp_new, logp_old, adv, mask: [B, L]. The surrogate is averaged over each sub-trajectory's valid
-    steps, then over the batch (the 1/(|B| |tau|) of the equation). Returns (objective, ratio [B, L],
-    clip fraction, CleanRL's approx KL mean((w - 1) - log w)). log w is clamped to +-LOG_RATIO_BOUND
-    before exp, so no ratio overflows.
-    """
-    m = mask.to(logp_new.dtype)
-    log_ratio = ((logp_new - logp_old) * m).clamp(-LOG_RATIO_BOUND, LOG_RATIO_BOUND)
-    ratio = torch.exp(log_ratio)  # [B, L], 1 on padding
-    surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
-    objective = ((surrogate * m).sum(-1) / m.sum(-1).clamp(min=1.0)).mean()
-    n = m.sum().clamp(min=1.0)
-    with torch.no_grad():
-        clip_frac = (((ratio - 1).abs() > clip_eps).to(m.dtype) * m).sum() / n
-        approx_kl = (((ratio - 1) - log_ratio) * m).sum() / n
-    return objective, ratio, clip_frac, approx_kl
-
-
-def value_loss(pred: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Eq. (ppocriticloss): mean over the sampled states of (V(s_h) - V_target(s_h))^2, V_target = A + V_old."""
-    m = mask.to(pred.dtype)
-    return (((pred - targets) ** 2) * m).sum() / m.sum().clamp(min=1.0)
-
-
-def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
-    """1 - Var(target - pred) / Var(target) (CleanRL's diagnostic; NaN when the targets are constant)."""
-    var = np.var(target)
-    return float("nan") if var == 0 else float(1.0 - np.var(target - pred) / var)
-
-
-def step_log_probs(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """log pi(a_t | context_t) [B, L] on the stored windows the policy acted with, and (mu, log_std)."""
-    B, L = batch["step_mask"].shape
-    windows = {k[2:]: v.flatten(0, 1) for k, v in batch.items() if k.startswith("w_")}  # [B*L, c, ...]
-    mu, log_std = policy_on_windows(model, windows)
-    mu, log_std = mu.view(B, L, -1), log_std.view(B, L, -1)
-    return tanh_gaussian_log_prob(mu, log_std, batch["actions"]), mu, log_std
-
-
-def ppo_update_step(model, ref_model, value_net, optimizer, kappa_optimizer, value_optimizer, batch: dict,
-                    args: Args, target_entropy: float, state_mean, state_std,
-                    where: str = "an update") -> dict:  # fmt: skip
-    """Algorithm 2 line 6, one policy step and one value step on a batch of sub-trajectories; returns statistics.
-
-    Policy: loss = -surrogate + beta KL(pi || pi_ref) - kappa H (Eq. ppo_policy: token-level ratio,
-    clip args.clip_eps, advantages normalised over the batch; kappa detached), its gradient norm clipped
-    at args.grad_clip over the policy's own parameters (not kappa). Dual step: log kappa descends
-    kappa (H - rho), so kappa grows while H < rho and shrinks while H > rho; kappa's gradient is then
-    cleared. Value: Eq. (ppocriticloss) on the batch's states (normalised by the state_mean, state_std
-    tensors), targets A + V from GAE.
-    """
-    step_mask = batch["step_mask"]  # [B, L]
-    m = step_mask.float()
-    adv = normalize_advantages(batch["advantages"], step_mask)  # over the batch (CleanRL)
-    logp, mu, log_std = step_log_probs(model, batch)
-    surrogate, ratio, clip_frac, approx_kl = ppo_clip_objective(logp, batch["logp"], adv, step_mask, args.clip_eps)
-    with torch.no_grad():
-        _, mu_ref, log_std_ref = step_log_probs(ref_model, batch)
-    kl = masked_mean(tanh_gaussian_kl(mu, log_std, mu_ref, log_std_ref), m)  # KL(pi || pi_ref)
-    entropy = masked_mean(tanh_gaussian_entropy(mu, log_std), m)  # H over the sub-trajectory steps
-    kappa = model.temperature
-    loss = -surrogate + args.kl_beta * kl - kappa.detach() * entropy
-
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    policy_params = [p for group in optimizer.param_groups for p in group["params"]]  # kappa is not among them
-    grad_norm = torch.nn.utils.clip_grad_norm_(policy_params, args.grad_clip)
-    check_finite(where, loss=loss, grad_norm=grad_norm)  # before the step: a NaN never reaches the weights
-    optimizer.step()
-    kappa_loss = kappa * (entropy - target_entropy).detach()  # dual step on kappa (section 3.2, ODT)
-    kappa_optimizer.zero_grad(set_to_none=True)
-    kappa_loss.backward()
-    kappa_optimizer.step()
-    kappa_optimizer.zero_grad(set_to_none=True)  # no stale gradient on kappa for a later clip or step
-
-    # Eq. (ppocriticloss) on the states of the sampled sub-trajectories, targets A + V from line 3
-    states = (batch["obs"] - state_mean) / state_std  # [B, L, obs_dim]
-    v_loss = value_loss(value_net(states), batch["targets"], step_mask)
-    value_optimizer.zero_grad(set_to_none=True)
-    v_loss.backward()
-    v_grad_norm = torch.nn.utils.clip_grad_norm_(value_net.parameters(), args.grad_clip)
-    check_finite(where, value_loss=v_loss, value_grad_norm=v_grad_norm)
-    value_optimizer.step()
-
-    raw_adv = batch["advantages"][step_mask]
-    stats = {"ratio_mean": ratio[step_mask].mean(), "ratio_max": ratio[step_mask].max(), "clip_frac": clip_frac,
-             "approx_kl": approx_kl, "kl_ref": kl, "entropy": entropy, "kappa": kappa, "policy_loss": loss,
-             "surrogate": surrogate, "kappa_entropy_term": kappa * entropy, "grad_norm": grad_norm,
-             "value_loss": v_loss, "adv_batch_mean": raw_adv.mean(), "adv_batch_std": raw_adv.std()}  # fmt: skip
-    return {k: float(v.detach()) for k, v in stats.items()}
 
 
 @torch.no_grad()
@@ -523,14 +338,231 @@ def store_old_log_probs(model, trajs: list[dict], device) -> None:
 
     The update recomputes ``step_log_probs`` on the stored windows and actions, so pi_old is that same
     function of the same inputs and every token ratio is 1 before an update. The rollout's sample
-    log-prob (pre-tanh) differs from the stored float32 action's by many nats once |mu| > ~6 (issue 8,
-    section 2). Writes tr["logp"] next to the rollout forward's own tr["rollout_logp"].
+    log-prob (pre-tanh) differs from the stored float32 action's by many nats once |mu| > ~6
+    (tests/test_ppo_dt.py, saturated policies). Writes tr["logp"] next to the rollout forward's own tr["rollout_logp"].
     """
     for tr in trajs:
         batch = {f"w_{k}": torch.as_tensor(v, device=device)[None] for k, v in tr["windows"].items()}  # [1, T, c, ..]
         batch["actions"] = torch.as_tensor(tr["actions"], device=device)[None]
         batch["step_mask"] = torch.ones(1, tr["length"], dtype=torch.bool, device=device)
         tr["logp"] = step_log_probs(model, batch)[0][0].cpu().numpy()
+
+
+def compute_gae(rewards: np.ndarray, values: np.ndarray, next_value: float, terminated: bool, gamma: float,
+                lam: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Eq. (gae) for one trajectory: A_h = sum_l (gamma lam)^l (r_{h+l} + gamma V(s_{h+l+1}) - V(s_{h+l})).
+
+    rewards [T], values [T] = V(s_0..s_{T-1}); next_value = V(s_T) of the observation after the
+    last step. A trajectory cut by the time limit (truncated) bootstraps from next_value; one that
+    terminated has V = 0 after the terminal step. Returns (advantages [T], value targets A + V [T]).
+    """
+    T = len(rewards)
+    v_next = np.append(values[1:], 0.0 if terminated else next_value)  # V(s_{h+1}) for h = 0..T-1
+    deltas = rewards + gamma * v_next - values
+    adv = np.zeros(T, dtype=np.float64)
+    running = 0.0
+    for h in reversed(range(T)):
+        running = deltas[h] + gamma * lam * running
+        adv[h] = running
+    return adv, adv + values
+
+
+@torch.no_grad()
+def replay_gae(replay: list[dict], value_fn, gamma: float, lam: float) -> list[dict]:
+    """Algorithm 2 line 3: GAE for every step of every buffered trajectory with the current V.
+
+    value_fn maps raw observations [N, obs_dim] (numpy) to values [N] (numpy); all states of the
+    replay (and each trajectory's final next-observation) go through it in one call. Writes
+    ``advantages``, ``targets`` and ``values`` [T] into each trajectory and returns the replay.
+    """
+    obs = np.concatenate([np.concatenate([tr["obs"], tr["final_obs"][None]]) for tr in replay])
+    values = value_fn(obs)
+    start = 0
+    for tr in replay:
+        T = tr["length"]
+        v = values[start : start + T + 1]
+        start += T + 1
+        tr["values"] = v[:T]
+        tr["advantages"], tr["targets"] = compute_gae(tr["rewards"], v[:T], float(v[T]), tr["terminated"], gamma, lam)
+    return replay
+
+
+def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
+    """1 - Var(target - pred) / Var(target) (CleanRL's diagnostic; NaN when the targets are constant)."""
+    var = np.var(target)
+    return float("nan") if var == 0 else float(1.0 - np.var(target - pred) / var)
+
+
+def sample_sub_trajectories(replay: list[dict], n_batch: int, length: int, rng: np.random.Generator) -> list:
+    """Algorithm 2 lines 4-5: n_batch trajectories with p(tau) = |tau| / sum |tau| (with replacement), and
+    one sub-trajectory of ``length`` consecutive steps from each, its start uniform over the valid
+    starts. Returns (trajectory index, start, stop) triples; a trajectory shorter than ``length`` is
+    taken whole (padded and masked later).
+    """
+    lengths = np.array([tr["length"] for tr in replay], dtype=np.float64)
+    picked = rng.choice(len(replay), size=n_batch, replace=True, p=lengths / lengths.sum())
+    out = []
+    for j in picked:
+        T = replay[j]["length"]
+        start = int(rng.integers(0, max(T - length, 0) + 1))
+        out.append((int(j), start, min(start + length, T)))
+    return out
+
+
+def gather_batch(replay: list[dict], picks: list, length: int, device) -> dict:
+    """Stack the picked sub-trajectories into padded tensors [B, L, ...] with a step mask [B, L]."""
+    B = len(picks)
+    first = replay[picks[0][0]]
+    fields = {k: np.zeros((B, length, *v.shape[1:]), dtype=v.dtype) for k, v in first["windows"].items()}
+    per_step = {k: np.zeros((B, length, *first[k].shape[1:]), dtype=np.float32)
+                for k in ("actions", "logp", "obs", "advantages", "targets")}  # fmt: skip
+    mask = np.zeros((B, length), dtype=bool)
+    for b, (j, start, stop) in enumerate(picks):
+        tr, n = replay[j], stop - start
+        for k in fields:
+            fields[k][b, :n] = tr["windows"][k][start:stop]
+        for k in per_step:
+            per_step[k][b, :n] = tr[k][start:stop]
+        mask[b, :n] = True
+    if not mask.all():  # padded steps get a valid one-step window so their (ignored) forward is finite
+        fields["mask"][~mask, -1] = True
+    batch = {f"w_{k}": torch.as_tensor(v, device=device) for k, v in fields.items()}  # [B, L, c, ...]
+    batch.update({k: torch.as_tensor(v, device=device) for k, v in per_step.items()})
+    batch["step_mask"] = torch.as_tensor(mask, device=device)
+    return batch
+
+
+def normalize_advantages(adv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Algorithm 2 line 5 (CleanRL): (A - mean) / (std + 1e-8) over the batch's valid steps; padding stays 0."""
+    valid = adv[mask]
+    std = valid.std() if valid.numel() > 1 else torch.ones((), dtype=adv.dtype, device=adv.device)
+    out = (adv - valid.mean()) / (std + ADV_EPS)
+    return torch.where(mask, out, torch.zeros_like(out))
+
+
+def step_log_probs(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """log pi(a_t | context_t) [B, L] on the stored windows the policy acted with, and (mu, log_std)."""
+    B, L = batch["step_mask"].shape
+    windows = {k[2:]: v.flatten(0, 1) for k, v in batch.items() if k.startswith("w_")}  # [B*L, c, ...]
+    mu, log_std = policy_on_windows(model, windows)
+    mu, log_std = mu.view(B, L, -1), log_std.view(B, L, -1)
+    return tanh_gaussian_log_prob(mu, log_std, batch["actions"]), mu, log_std
+
+
+def ppo_clip_objective(logp_new, logp_old, adv, mask, clip_eps: float):
+    """Eq. (ppo_policy): token-level ratio w = exp(log pi - log pi_old), min(w A, clip(w, 1-eps, 1+eps) A).
+
+    logp_new, logp_old, adv, mask: [B, L]. The surrogate is averaged over each sub-trajectory's valid
+    steps, then over the batch (the 1/(|B| |tau|) of the equation). Returns (objective, ratio [B, L],
+    clip fraction, CleanRL's approx KL mean((w - 1) - log w)). log w is clamped to +-LOG_RATIO_BOUND
+    before exp, so no ratio overflows.
+    """
+    m = mask.to(logp_new.dtype)
+    log_ratio = ((logp_new - logp_old) * m).clamp(-LOG_RATIO_BOUND, LOG_RATIO_BOUND)
+    ratio = torch.exp(log_ratio)  # [B, L], 1 on padding
+    surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
+    objective = ((surrogate * m).sum(-1) / m.sum(-1).clamp(min=1.0)).mean()
+    n = m.sum().clamp(min=1.0)
+    with torch.no_grad():
+        clip_frac = (((ratio - 1).abs() > clip_eps).to(m.dtype) * m).sum() / n
+        approx_kl = (((ratio - 1) - log_ratio) * m).sum() / n
+    return objective, ratio, clip_frac, approx_kl
+
+
+def value_loss(pred: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Eq. (ppocriticloss): mean over the sampled states of (V(s_h) - V_target(s_h))^2, V_target = A + V_old."""
+    m = mask.to(pred.dtype)
+    return (((pred - targets) ** 2) * m).sum() / m.sum().clamp(min=1.0)
+
+
+def ppo_update_step(model, ref_model, value_net, optimizer, kappa_optimizer, value_optimizer, batch: dict,
+                    args: Args, target_entropy: float, state_mean, state_std,
+                    where: str = "an update") -> dict:  # fmt: skip
+    """Algorithm 2 line 6, one policy step and one value step on a batch of sub-trajectories; returns statistics.
+
+    Policy: loss = -surrogate + beta KL(pi || pi_ref) - kappa H (Eq. ppo_policy: token-level ratio,
+    clip args.clip_eps, advantages normalised over the batch; kappa detached), its gradient norm clipped
+    at args.grad_clip over the policy's own parameters (not kappa). Dual step: log kappa descends
+    kappa (H - rho), so kappa grows while H < rho and shrinks while H > rho; kappa's gradient is then
+    cleared. Value: Eq. (ppocriticloss) on the batch's states (normalised by the state_mean, state_std
+    tensors), targets A + V from GAE.
+    """
+    step_mask = batch["step_mask"]  # [B, L]
+    m = step_mask.float()
+    adv = normalize_advantages(batch["advantages"], step_mask)  # over the batch (CleanRL)
+    logp, mu, log_std = step_log_probs(model, batch)
+    surrogate, ratio, clip_frac, approx_kl = ppo_clip_objective(logp, batch["logp"], adv, step_mask, args.clip_eps)
+    with torch.no_grad():
+        _, mu_ref, log_std_ref = step_log_probs(ref_model, batch)
+    kl = masked_mean(tanh_gaussian_kl(mu, log_std, mu_ref, log_std_ref), m)  # KL(pi || pi_ref)
+    entropy = masked_mean(tanh_gaussian_entropy(mu, log_std), m)  # H over the sub-trajectory steps
+    kappa = model.temperature
+    loss = -surrogate + args.kl_beta * kl - kappa.detach() * entropy
+
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    policy_params = [p for group in optimizer.param_groups for p in group["params"]]  # kappa is not among them
+    grad_norm = torch.nn.utils.clip_grad_norm_(policy_params, args.grad_clip)
+    check_finite(where, loss=loss, grad_norm=grad_norm)  # before the step: a NaN never reaches the weights
+    optimizer.step()
+    kappa_loss = kappa * (entropy - target_entropy).detach()  # dual step on kappa (section 3.2, ODT)
+    kappa_optimizer.zero_grad(set_to_none=True)
+    kappa_loss.backward()
+    kappa_optimizer.step()
+    kappa_optimizer.zero_grad(set_to_none=True)  # no stale gradient on kappa for a later clip or step
+
+    # Eq. (ppocriticloss) on the states of the sampled sub-trajectories, targets A + V from line 3
+    states = (batch["obs"] - state_mean) / state_std  # [B, L, obs_dim]
+    v_loss = value_loss(value_net(states), batch["targets"], step_mask)
+    value_optimizer.zero_grad(set_to_none=True)
+    v_loss.backward()
+    v_grad_norm = torch.nn.utils.clip_grad_norm_(value_net.parameters(), args.grad_clip)
+    check_finite(where, value_loss=v_loss, value_grad_norm=v_grad_norm)
+    value_optimizer.step()
+
+    raw_adv = batch["advantages"][step_mask]
+    stats = {"ratio_mean": ratio[step_mask].mean(), "ratio_max": ratio[step_mask].max(), "clip_frac": clip_frac,
+             "approx_kl": approx_kl, "kl_ref": kl, "entropy": entropy, "kappa": kappa, "policy_loss": loss,
+             "surrogate": surrogate, "kappa_entropy_term": kappa * entropy, "grad_norm": grad_norm,
+             "value_loss": v_loss, "adv_batch_mean": raw_adv.mean(), "adv_batch_std": raw_adv.std()}  # fmt: skip
+    return {k: float(v.detach()) for k, v in stats.items()}
+
+
+def update_iteration(model, ref_model, value_net, optimizer, kappa_optimizer, value_optimizer, replay: list[dict],
+                     args: Args, rng: np.random.Generator, target_entropy: float, state_mean, state_std, device,
+                     n_policy_updates: int, iteration: int) -> tuple[dict, int]:  # fmt: skip
+    """Algorithm 2 lines 4-6, args.n_updates times: sample a sub-trajectory batch, one ``ppo_update_step``; pi_ref
+    becomes a copy of pi every args.ref_update_every policy updates (paper section 2). Returns (the iteration's
+    train/* means, the policy updates made so far)."""
+    model.train()  # dropout is 0, so train() and eval() compute the same function
+    upd: dict[str, list] = {}
+    for _ in range(args.n_updates):
+        picks = sample_sub_trajectories(replay, args.n_batch, args.c_train, rng)
+        batch = gather_batch(replay, picks, args.c_train, device)
+        out = ppo_update_step(model, ref_model, value_net, optimizer, kappa_optimizer, value_optimizer, batch, args,
+                              target_entropy, state_mean, state_std,
+                              where=f"iteration {iteration}, update {n_policy_updates + 1}")  # fmt: skip
+        n_policy_updates += 1
+        if n_policy_updates % args.ref_update_every == 0:
+            ref_model.load_state_dict(model.state_dict())
+        for key, val in out.items():
+            upd.setdefault(key, []).append(val)
+    return {f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v}, n_policy_updates
+
+
+def replay_statistics(replay: list[dict], new_trajs: list[dict]) -> dict:
+    """Line 3's diagnostics over the replay after GAE, and the new steps' rollout vs stored log-prob gap."""
+    all_adv = np.concatenate([tr["advantages"] for tr in replay])
+    all_values = np.concatenate([tr["values"] for tr in replay])
+    all_targets = np.concatenate([tr["targets"] for tr in replay])
+    return {
+        "gae/advantage_mean": float(all_adv.mean()), "gae/advantage_std": float(all_adv.std()),
+        "gae/value_mean": float(all_values.mean()), "gae/target_mean": float(all_targets.mean()),
+        "gae/explained_variance": explained_variance(all_values, all_targets),
+        "replay/trajectories": len(replay), "replay/steps": int(sum(tr["length"] for tr in replay)),
+        "replay/truncated_fraction": float(np.mean([tr["truncated"] for tr in replay])),
+        "diag/rollout_logp_mismatch": float(max(np.abs(t["rollout_logp"] - t["logp"]).max() for t in new_trajs)),
+    }  # fmt: skip
 
 
 def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
@@ -575,7 +607,7 @@ if __name__ == "__main__":
     model, pre = load_checkpoint(ckpt_file, device)
     if pre["dataset"] != args.env_id:
         sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
-    if model.cfg.backbone != "dt":  # its RTG conditioning assumes the DT (issue 11: a Reinformer is grpo_dt.py's)
+    if model.cfg.backbone != "dt":  # its RTG conditioning assumes the DT; grpo_dt.py finetunes a Reinformer
         sys.exit(f"error: {ckpt_file} holds a {model.cfg.backbone} model; PPO-DT finetunes DTs only (see grpo_dt.py)")
     state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
     state_std = np.asarray(pre["state_std"], dtype=np.float32)
@@ -630,7 +662,7 @@ if __name__ == "__main__":
 
     nan = float("nan")
     for iteration in range(start_iter + 1, args.iterations + 1):
-        times, stats = {}, {}
+        times = {}
 
         # ALGO LOGIC: Algorithm 2 line 2, K_PPO full trajectories into the FIFO replay (no relabeling)
         t0 = time.time()
@@ -646,35 +678,16 @@ if __name__ == "__main__":
         # ALGO LOGIC: line 3, GAE for every buffered step with the current V (Eq. gae)
         t0 = time.time()
         replay_gae(replay, value_fn, args.gamma, args.gae_lambda)
-        all_adv = np.concatenate([tr["advantages"] for tr in replay])
-        all_values = np.concatenate([tr["values"] for tr in replay])
-        all_targets = np.concatenate([tr["targets"] for tr in replay])
-        stats.update({
-            "gae/advantage_mean": float(all_adv.mean()), "gae/advantage_std": float(all_adv.std()),
-            "gae/value_mean": float(all_values.mean()), "gae/target_mean": float(all_targets.mean()),
-            "gae/explained_variance": explained_variance(all_values, all_targets),
-            "replay/trajectories": len(replay), "replay/steps": int(sum(tr["length"] for tr in replay)),
-            "replay/truncated_fraction": float(np.mean([tr["truncated"] for tr in replay])),
-            "diag/rollout_logp_mismatch": float(max(np.abs(t["rollout_logp"] - t["logp"]).max() for t in new_trajs)),
-        })  # fmt: skip
+        stats = replay_statistics(replay, new_trajs)
         times["gae"] = time.time() - t0
 
         # ALGO LOGIC: lines 4-6, sub-trajectory batches; token-level PPO (Eq. ppo_policy) and value (Eq. ppocriticloss)
         t0 = time.time()
-        model.train()  # dropout is 0, so train() and eval() compute the same function
-        upd: dict[str, list] = {}
-        for _ in range(args.n_updates):
-            picks = sample_sub_trajectories(replay, args.n_batch, args.c_train, rng)
-            batch = gather_batch(replay, picks, args.c_train, device)
-            out = ppo_update_step(model, ref_model, value_net, optimizer, kappa_optimizer, value_optimizer, batch,
-                                  args, target_entropy, mean_t, std_t,
-                                  where=f"iteration {iteration}, update {n_policy_updates + 1}")  # fmt: skip
-            n_policy_updates += 1
-            if n_policy_updates % args.ref_update_every == 0:  # slow reference (paper section 2)
-                ref_model.load_state_dict(model.state_dict())
-            for key, val in out.items():
-                upd.setdefault(key, []).append(val)
-        stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v})
+        train_stats, n_policy_updates = update_iteration(
+            model, ref_model, value_net, optimizer, kappa_optimizer, value_optimizer, replay, args, rng,
+            target_entropy, mean_t, std_t, device, n_policy_updates, iteration,
+        )  # fmt: skip
+        stats.update(train_stats)
         times["updates"] = time.time() - t0
         check_finite(f"iteration {iteration}", policy=model, value_net=value_net)
         check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # finite garbage

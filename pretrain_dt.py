@@ -52,9 +52,10 @@ from common.runs import Run, UserError, apply_learning_rate, check_args, prepare
 from common.video import record_episode
 
 # Per-dataset values. c_offline and n_batch: the paper's GRPO-DT table (Table "domain-specific");
-# num_updates: ODT's per-environment pretraining lengths (REFERENCE.md section 1, "Decision on
-# pretraining length"); g_online (used as the evaluation RTG) and c_online (evaluation context)
-# from the same table, so the pretrained DT is scored the way finetuning will condition it.
+# num_updates: the pretraining lengths of ODT's main.py (5000) and of Yan et al.'s readme commands
+# (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers: 10000 on walker2d, 40000 on Adroit, 5000 x 40
+# on AntMaze); g_online (used as the evaluation RTG) and c_online (evaluation context) from the same
+# table, so the pretrained DT is scored the way finetuning will condition it.
 PRESETS = {
     **{f"hopper-{q}-v2": dict(context=20, batch_size=256, num_updates=5000, eval_rtg=7200, eval_context=1)
        for q in ("random", "medium", "medium-replay")},
@@ -71,7 +72,7 @@ PRESETS = {
     "antmaze-umaze-v2": dict(context=5, batch_size=256, num_updates=200000, eval_rtg=2, eval_context=1),
     "antmaze-umaze-diverse-v2": dict(context=1, batch_size=256, num_updates=200000, eval_rtg=2, eval_context=5),
 }  # fmt: skip
-# RTG scale (REFERENCE.md section 1): rewards are in raw units on MuJoCo and Adroit, 0/1 on AntMaze.
+# RTG scale (ODT's main.py: 0.001, 1.0 on AntMaze): rewards are in raw units on MuJoCo and Adroit, 0/1 on AntMaze.
 RTG_SCALE = {"mujoco": 1e-3, "adroit": 1e-3, "antmaze": 1.0}
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes use seeds disjoint from training's
 # Reinformer's own settings (Dragon-Zhuang/Reinformer main.py and data/d4rl_trajectory_dataset.py),
@@ -196,6 +197,20 @@ def resolve(args: Args) -> Args:
     return args
 
 
+def validate_args(args: Args) -> None:
+    """Reject nonsense values once presets are resolved, before any work: one line each (UserError)."""
+    check_args(
+        args,
+        positive=("save_every", "generated_steps", "num_updates", "batch_size", "context", "learning_rate",
+                  "warmup_steps", "grad_clip", "hidden_size", "n_layer", "n_head", "init_temperature",
+                  "temperature_lr", "rtg_scale", "eval_every", "eval_episodes", "eval_context", "log_every"),
+        non_negative=("weight_decay",),
+        multiple_of=(("hidden_size", "n_head"),),
+    )  # fmt: skip
+    if not 0 <= args.dropout < 1:
+        raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
+
+
 def expectile_loss(r_hat: torch.Tensor, rtg: torch.Tensor, mask: torch.Tensor, tau: float) -> torch.Tensor:
     """Reinformer's return loss (trainer.py): expectile regression of R_hat toward the RTG.
 
@@ -209,20 +224,6 @@ def expectile_loss(r_hat: torch.Tensor, rtg: torch.Tensor, mask: torch.Tensor, t
     norm = target.abs().mean().clamp(min=EXPECTILE_NORM_EPS)
     u = (target - pred) / norm
     return (torch.abs(tau - (u < 0).float()) * u**2).mean()
-
-
-def validate_args(args: Args) -> None:
-    """Reject nonsense values once presets are resolved, before any work: one line each (UserError)."""
-    check_args(
-        args,
-        positive=("save_every", "generated_steps", "num_updates", "batch_size", "context", "learning_rate",
-                  "warmup_steps", "grad_clip", "hidden_size", "n_layer", "n_head", "init_temperature",
-                  "temperature_lr", "rtg_scale", "eval_every", "eval_episodes", "eval_context", "log_every"),
-        non_negative=("weight_decay",),
-        multiple_of=(("hidden_size", "n_head"),),
-    )  # fmt: skip
-    if not 0 <= args.dropout < 1:
-        raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
 
 
 def pretrain_step(model, optimizer, scheduler, temperature_optimizer, batch, target_entropy, grad_clip,
@@ -349,7 +350,7 @@ if __name__ == "__main__":
     def run_eval(update: int) -> None:
         # Headline score at eval_context (preset c_online: the context finetuning acts with, so it is the score
         # finetuning starts from); beside it the score at the training context c_offline, since a K=20 model
-        # evaluated at context 1 can lose most of its score (issue 8, section 1).
+        # evaluated at context 1 can lose most of its score (docs/pretrain_dt.md, detail 13).
         contexts = {"": args.eval_context}
         if args.eval_train_context and args.context != args.eval_context:
             contexts["_train_context"] = args.context

@@ -6,7 +6,7 @@ One run of ``pretrain_dt.py`` is grown in chunks of ``--every`` updates (``--res
 not depend on the length: pass a fixed ``--warmup-steps``). After each chunk the checkpoint is copied to
 ``ckpt_<updates>.pt`` and scored while the next chunk trains:
 
-- mean-action score (D4RL normalised, ``pretrain_dt.evaluate``: 10 episodes, seeds seed + 10000) at every
+- mean-action score (D4RL normalised, ``common.evaluation.evaluate``: 10 episodes, seeds seed + 10000) at every
   (context, target) pair of ``--contexts`` x ``--targets``;
 - stochastic-policy score at every context for ``--stochastic-target`` (actions sampled from the tanh-Gaussian
   with a generator of its own, seeded per evaluation), and the policy's entropy along those rollouts (the
@@ -48,9 +48,10 @@ sys.path.insert(0, ROOT)
 from common.checkpoint import load_checkpoint  # noqa: E402
 from common.datasets import SegmentBatcher, load_trajectories  # noqa: E402
 from common.envs import get_spec  # noqa: E402
+from common.evaluation import evaluate  # noqa: E402
 from common.model import ContextWindow, tanh_gaussian_mean_action, tanh_gaussian_sample  # noqa: E402
 from common.state import BatchEnv  # noqa: E402
-from pretrain_dt import EVAL_SEED_OFFSET, evaluate  # noqa: E402
+from pretrain_dt import EVAL_SEED_OFFSET  # noqa: E402
 
 # The small model of the CPU studies (width 128, 3 layers, 1 head, batch 64), LAMB lr 1e-3 (docs/pretrain_dt.md,
 # detail 6) with a warmup fixed at 500 updates (10% of ODT's 5000 hopper updates), so every checkpoint of the

@@ -54,12 +54,19 @@ def evaluate(model, env_id, n_episodes, target_return, context, state_mean, stat
 # consumes a training RNG stream, so a run with them logs the same training values as one without.
 
 
-def check_protocol(protocol_context: Optional[int], protocol_rtg: Optional[float], model_context: int) -> Optional[str]:
-    """The one-line problem with --protocol-context / --protocol-rtg for a model of context K, or None."""
+PROTOCOL_FLAGS = ("protocol_context", "protocol_rtg", "eval_stochastic")
+"""The Args fields of the protocol: they change no training value, so a resume may change them."""
+
+
+def check_protocol(protocol_context: Optional[int], protocol_rtg: Optional[float],
+                   model_context: Optional[int]) -> Optional[str]:  # fmt: skip
+    """The one-line problem with --protocol-context / --protocol-rtg for a model of context K (None: unknown yet)."""
     if (protocol_context is None) != (protocol_rtg is None):
         return "--protocol-context and --protocol-rtg go together (the protocol's context and target return)"
-    if protocol_context is not None and not 1 <= protocol_context <= model_context:
-        return f"--protocol-context {protocol_context} is outside 1..{model_context}, the model's context K"
+    if protocol_context is not None and protocol_context < 1:
+        return f"--protocol-context {protocol_context} must be at least 1"
+    if protocol_context is not None and model_context is not None and protocol_context > model_context:
+        return f"--protocol-context {protocol_context} is more than the model's context K = {model_context}"
     return None
 
 

@@ -420,6 +420,40 @@ def test_kappa_is_not_in_the_policys_gradient_clip():
     assert all(torch.equal(a, b) for a, b in zip(results[0][1], results[1][1]))
 
 
+def schedule_case(n_updates, ref_update_every, done_before):
+    """update_iteration on a tiny replay (GAE from an untrained value net); returns (model before, model, ref, out)."""
+    model = tiny_model()
+    trajs, _ = collect(model)
+    args = ppo_dt.resolve(ppo_dt.Args(env_id="hopper-random-v2", n_batch=3, c_train=4, n_updates=n_updates,
+                                      ref_update_every=ref_update_every, learning_rate=1e-2))  # fmt: skip
+    before, ref = copy.deepcopy(model), copy.deepcopy(model)
+    value_net, opt, kopt, vopt = make_ppo(model, args)
+    zero, one = torch.zeros(11), torch.ones(11)
+    ppo_dt.replay_gae(trajs, lambda o: value_net(torch.as_tensor(o, dtype=torch.float32)).double().numpy(), 0.99, 0.95)
+    torch.manual_seed(0)
+    out = ppo_dt.update_iteration(model, ref, value_net, opt, kopt, vopt, trajs, args, np.random.default_rng(0), -3.0,
+                                  zero, one, "cpu", done_before, 1)  # fmt: skip
+    return before, model, ref, out
+
+
+def same_weights(a, b):
+    return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+
+def test_update_schedule_counts_updates_and_refreshes_pi_ref_every_ref_update_every():
+    """Algorithm 2 lines 4-6 as the loop runs them: n_updates steps, pi_ref := pi after every ref_update_every-th."""
+    before, model, ref, (stats, done) = schedule_case(n_updates=2, ref_update_every=2, done_before=0)
+    assert done == 2 and not same_weights(model, before) and same_weights(ref, model)  # refreshed after update 2
+    assert set(stats) >= {"train/ratio_mean", "train/value_loss", "train/kl_ref"} and all(
+        k[:6] == "train/" for k in stats
+    )
+    assert stats["train/kl_ref"] > 0  # the mean of the 1st step's KL 0 and the 2nd's, taken after pi moved
+    before, model, ref, (_, done) = schedule_case(n_updates=2, ref_update_every=3, done_before=0)
+    assert done == 2 and same_weights(ref, before)  # no refresh yet
+    before, model, ref, (_, done) = schedule_case(n_updates=2, ref_update_every=2, done_before=1)
+    assert done == 3 and not same_weights(ref, before) and not same_weights(ref, model)  # refreshed after update 2
+
+
 def test_rollout_windows_carry_timesteps_0_to_t_minus_1():
     trajs, _ = collect(tiny_model(context=3), context=3)
     for tr in trajs:
