@@ -102,18 +102,13 @@ PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
 N_FULL = {"mujoco": 1, "adroit": 5, "antmaze": 1}
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
-# Bound on |log w| before exp (section 3 of issue 8). A sequence log-ratio sums L_traj x dim(A) terms
-# and exp overflows float32 above 88.7 nats. Inside [-20, 20] nothing changes; beyond it: with A > 0 and
-# w > e^20 the clipped term is already the min (zero gradient), with w < e^-20 the term's gradient is
-# below |A| e^-20 ~ 2e-9 |A|; only A < 0 with w > e^20 changes, from an unbounded term that would
-# dominate (or overflow) the clipped gradient norm to a constant -e^20 |A| with no gradient, the same
-# treatment dual-clip PPO (Ye et al. 2020) gives such terms at a far smaller bound.
+# Bound on |log w| before exp: a sequence log-ratio sums L_traj x dim(A) terms and exp overflows float32 above
+# 88.7 nats. Beyond +-20 only A < 0 with w > e^20 changes (A > 0 there is clipped already, w < e^-20 has a gradient
+# below 2e-9 |A|): a constant -e^20 |A| with no gradient, as dual-clip PPO (Ye et al. 2020) treats such terms.
 LOG_RATIO_BOUND = 20.0
-# Divergence guard (docs/grpo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
-# Measured, iteration means on hopper (dim(A) 3): README's CPU configuration (128 x 3 DT, 6 iterations) KL
-# <= 4.4e-5, entropy 2.04 to 2.05; its documented 30-iteration runs entropy >= -0.27; tiny runs KL <= 6e-6,
-# entropy >= 0.22. At learning rate 1e3 (tiny run, AMD EPYC): KL 1.6e12 to 2.5e16 (0 right after a reference
-# refresh), entropy -1.8e6 to -4.3e8 from the 2nd iteration on. The bounds (300, -60) sit far from both.
+# Divergence guard: a run can diverge without a NaN. Measured iteration means on hopper (docs/grpo_dt.md,
+# "Divergence guard"): healthy runs KL <= 4.4e-5, entropy >= -0.27; at learning rate 1e3 KL 1.6e12 to 2.5e16,
+# entropy -1.8e6 to -4.3e8. The bounds (300, -60 for dim(A) 3) sit far from both.
 MAX_KL_PER_DIM = 100.0
 """KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
 MIN_ENTROPY_PER_DIM = -20.0
@@ -172,7 +167,7 @@ class Args:
     sub_buffer_size: int = 2048
     """sub-trajectory FIFO buffer (paper: 2048)"""
     n_updates: int = 8
-    """policy optimizer steps per iteration, each on n_batch sub-trajectories (REFERENCE.md: '8 x 256')"""
+    """policy optimizer steps per iteration, each on n_batch sub-trajectories (paper, Experiments: '8 x 256')"""
     n_batch: Optional[int] = None
     """sub-trajectories per optimizer step, drawn uniformly from the buffer (preset)"""
     c_online: Optional[int] = None
@@ -271,94 +266,8 @@ def validate_args(args: Args) -> None:
         check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
 
 
-# ALGO LOGIC: the pieces of Algorithm 1, as plain functions
-
-
-def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (normalization): A = (r - group mean) / group std, per group; and the Delta_r filter.
-
-    rewards [n_groups, G] -> (advantages [n_groups, G], keep [n_groups, G] bool). A member is kept
-    when |r - mean| > delta_r (paper appendix: "discard those whose raw rewards are within an
-    additive margin Delta_r of the group-average reward"). The std is the unbiased sample std, as
-    in common GRPO implementations. A group with zero spread gets advantage 0 (no NaN) and, since
-    |r - mean| = 0 <= delta_r, is dropped whole.
-    """
-    mean = rewards.mean(axis=1, keepdims=True)
-    std = rewards.std(axis=1, ddof=1, keepdims=True)
-    centred = rewards - mean
-    adv = np.divide(centred, std, out=np.zeros_like(centred), where=std > 0)
-    keep = np.abs(centred) > delta_r
-    return adv, keep
-
-
-def active_sampling_probs(variance: np.ndarray) -> np.ndarray:
-    """Paper section 3.2: p_h = softmax_h(sigma_h^2), sigma_h^2 = mean over action dims of the variance.
-
-    variance [T, act_dim] -> p [T].
-    """
-    score = variance.mean(axis=1)
-    z = np.exp(score - score.max())  # softmax, shifted for stability
-    return z / z.sum()
-
-
-def importance_ratio(logp_new, logp_old, step_mask, kind: str) -> torch.Tensor:
-    """The importance ratio of each sub-trajectory, from per-step log-probs [B, L] and mask [B, L].
-
-    sequence  (Eq. grpo_advantage): exp(sum_t log pi - sum_t log pi_old)             -> [B]
-    geometric (GSPO's geometric mean): exp(mean_t (log pi - log pi_old))              -> [B]
-    token     (standard GRPO, Eq. originegrpoadv): exp(log pi_t - log pi_old_t)       -> [B, L]
-    The log-ratio is clamped to +-LOG_RATIO_BOUND before exp, so no ratio is inf or 0 (see the constant).
-    """
-    return torch.exp(log_importance_ratio(logp_new, logp_old, step_mask, kind))
-
-
-def log_importance_ratio(logp_new, logp_old, step_mask, kind: str) -> torch.Tensor:
-    """log w of ``importance_ratio``, bounded to [-LOG_RATIO_BOUND, LOG_RATIO_BOUND]: [B] or [B, L]."""
-    m = step_mask.to(logp_new.dtype)
-    diff = (logp_new - logp_old) * m
-    if kind == "sequence":
-        log_w = diff.sum(-1)
-    elif kind == "geometric":
-        log_w = diff.sum(-1) / m.sum(-1).clamp(min=1.0)
-    elif kind == "token":
-        log_w = diff
-    else:
-        raise ValueError(f"unknown ratio kind {kind}")
-    return log_w.clamp(-LOG_RATIO_BOUND, LOG_RATIO_BOUND)
-
-
-def clipped_objective(ratio, adv, clip_eps: float, step_mask, dual_clip: Optional[float] = None):
-    """PPO's clipped surrogate min(w A, clip(w, 1-eps, 1+eps) A), averaged; and the clip fraction.
-
-    A sequence-level ratio [B] is one term per sub-trajectory. A token-level ratio [B, L] is
-    averaged over each sub-trajectory's valid steps, then over the batch (Eq. originegrpoadv).
-    With ``dual_clip`` c (an argument, not the paper's: dual-clip PPO, Ye et al. 2020) a term with
-    A < 0 is bounded below by c A, so a negative-advantage entry whose ratio grew past c (a stale
-    FIFO entry, typically) adds no gradient instead of one of size w |A|.
-    """
-    a = adv if ratio.dim() == 1 else adv[:, None]
-    surrogate = torch.minimum(ratio * a, ratio.clamp(1 - clip_eps, 1 + clip_eps) * a)
-    if dual_clip is not None:
-        surrogate = torch.where(a < 0, torch.maximum(surrogate, dual_clip * a), surrogate)
-    if ratio.dim() == 1:
-        clipped = ((ratio - 1).abs() > clip_eps).float()
-        return surrogate.mean(), clipped.mean()
-    m = step_mask.to(ratio.dtype)
-    per_traj = (surrogate * m).sum(-1) / m.sum(-1).clamp(min=1.0)
-    clipped = (((ratio - 1).abs() > clip_eps).float() * m).sum() / m.sum()
-    return per_traj.mean(), clipped
-
-
-def hindsight_relabel(window_rtg: torch.Tensor, final_rtg: np.ndarray, rtg_scale: float) -> torch.Tensor:
-    """Ablation (section 3.1): replace every RTG token by the return actually achieved from that step.
-
-    A token is (g_online - rewards received so far) * scale, so the achieved return-to-go at step t
-    is token_t - token_after_the_episode_end. window_rtg [n, L, c, 1] (scaled), final_rtg [n] (raw).
-    """
-    shift = torch.as_tensor(final_rtg * rtg_scale, dtype=window_rtg.dtype, device=window_rtg.device)
-    return window_rtg - shift.view(-1, *([1] * (window_rtg.dim() - 1)))
-
-
+# ALGO LOGIC: the pieces of Algorithm 1, in its order, as plain functions
+# ---- Algorithm 1 line 2: full trajectories with the current policy (rollout steps every kind of episode)
 def discounted_sum(rewards: np.ndarray, gamma: float) -> np.ndarray:
     """sum_t gamma^t r_t along the last axis (rewards after an episode ended are 0)."""
     return (rewards * gamma ** np.arange(rewards.shape[-1])).sum(-1)
@@ -449,9 +358,15 @@ def collect_full_trajectories(model, env_id, n, seed, g_online, context, state_m
     return trajectories, rec["env_steps"]
 
 
-def stack_windows(rows: list[dict], device) -> dict:
-    """Stack numpy window rows (ContextWindow.get_rows) into device tensors."""
-    return {k: torch.as_tensor(np.stack([r[k] for r in rows]), device=device) for k in rows[0]}
+# ---- Algorithm 1 lines 3-5: trajectories from the replay, reset points in each (active sampling)
+def active_sampling_probs(variance: np.ndarray) -> np.ndarray:
+    """Paper section 3.2: p_h = softmax_h(sigma_h^2), sigma_h^2 = mean over action dims of the variance.
+
+    variance [T, act_dim] -> p [T].
+    """
+    score = variance.mean(axis=1)
+    z = np.exp(score - score.max())  # softmax, shifted for stability
+    return z / z.sum()
 
 
 @torch.no_grad()
@@ -476,6 +391,7 @@ def choose_reset_points(model, replay, n_traj, k, rng, mode, device) -> list[tup
     return points
 
 
+# ---- Algorithm 1 line 6: G sub-trajectories from each reset point, scored over L_traj + L_eval steps
 def generate_groups(model, envs, points, replay, args, state_mean, state_std, device):
     """Algorithm 1 line 6: G sub-trajectories from each reset point, scored over L_traj + L_eval steps.
 
@@ -522,6 +438,35 @@ def records_to_entries(rec, device, length: Optional[int] = None) -> dict:
     }
 
 
+def hindsight_relabel(window_rtg: torch.Tensor, final_rtg: np.ndarray, rtg_scale: float) -> torch.Tensor:
+    """Ablation (section 3.1): replace every RTG token by the return actually achieved from that step.
+
+    A token is (g_online - rewards received so far) * scale, so the achieved return-to-go at step t
+    is token_t - token_after_the_episode_end. window_rtg [n, L, c, 1] (scaled), final_rtg [n] (raw).
+    """
+    shift = torch.as_tensor(final_rtg * rtg_scale, dtype=window_rtg.dtype, device=window_rtg.device)
+    return window_rtg - shift.view(-1, *([1] * (window_rtg.dim() - 1)))
+
+
+# ---- Algorithm 1 line 7: group-normalised advantages (Eq. normalization) and the Delta_r filter
+def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (normalization): A = (r - group mean) / group std, per group; and the Delta_r filter.
+
+    rewards [n_groups, G] -> (advantages [n_groups, G], keep [n_groups, G] bool). A member is kept
+    when |r - mean| > delta_r (paper appendix: "discard those whose raw rewards are within an
+    additive margin Delta_r of the group-average reward"). The std is the unbiased sample std, as
+    in common GRPO implementations. A group with zero spread gets advantage 0 (no NaN) and, since
+    |r - mean| = 0 <= delta_r, is dropped whole.
+    """
+    mean = rewards.mean(axis=1, keepdims=True)
+    std = rewards.std(axis=1, ddof=1, keepdims=True)
+    centred = rewards - mean
+    adv = np.divide(centred, std, out=np.zeros_like(centred), where=std > 0)
+    keep = np.abs(centred) > delta_r
+    return adv, keep
+
+
+# ---- Algorithm 1 line 8: the sub-trajectory FIFO, each entry with its pi_old
 @torch.no_grad()
 def store_old_log_probs(model, entries: dict) -> float:
     """log pi_old of the stored sub-trajectories, by the update's own function on the stored inputs.
@@ -529,8 +474,8 @@ def store_old_log_probs(model, entries: dict) -> float:
     The update recomputes ``step_log_probs`` on the stored windows and actions, so pi_old must be that
     same function of the same inputs, or the ratio is not 1 before any update: the rollout's sample
     log-prob (pre-tanh) and a float32 action's atanh differ by many nats once |mu| > ~6, which NLL
-    pretraining on actions at +-1 reaches (issue 8, section 2; q_grpo_dt.py stores its pi_old the same
-    way). Sets entries["old_logp"] [n, L], drops entries["rollout_logp"], and returns the largest
+    pretraining on actions at +-1 reaches (docs/grpo_dt.md; q_grpo_dt.py stores its pi_old the same way).
+    Sets entries["old_logp"] [n, L], drops entries["rollout_logp"], and returns the largest
     |rollout log-prob - stored log-prob| over valid steps (logged as diag/rollout_logp_mismatch).
     """
     entries["old_logp"] = step_log_probs(model, entries)[0]
@@ -541,6 +486,14 @@ def store_old_log_probs(model, entries: dict) -> float:
     return float((rollout_logp[m] - entries["old_logp"][m]).abs().max())
 
 
+def append_fifo(buffer: Optional[dict], new: dict, capacity: int) -> dict:
+    """FIFO of dict-of-tensors: append rows, keep the newest ``capacity``."""
+    if buffer is None:
+        return {k: v[-capacity:] for k, v in new.items()}
+    return {k: torch.cat([buffer[k], new[k]])[-capacity:] for k in buffer}
+
+
+# ---- Algorithm 1 line 10: policy updates with the sequence-level ratio (Eq. grpo_advantage), KL and kappa
 def step_log_probs(model, entries: dict, return_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """log pi(a_t | context_t) [B, L] for stored sub-trajectories, with the policy's (mu, log_std).
 
@@ -558,6 +511,54 @@ def step_log_probs(model, entries: dict, return_grad: bool = False) -> tuple[tor
     mu, log_std = policy_on_windows(model, windows)
     mu, log_std = mu.view(B, L, -1), log_std.view(B, L, -1)
     return tanh_gaussian_log_prob(mu, log_std, entries["actions"]), mu, log_std
+
+
+def log_importance_ratio(logp_new, logp_old, step_mask, kind: str) -> torch.Tensor:
+    """log w of ``importance_ratio``, bounded to [-LOG_RATIO_BOUND, LOG_RATIO_BOUND]: [B] or [B, L]."""
+    m = step_mask.to(logp_new.dtype)
+    diff = (logp_new - logp_old) * m
+    if kind == "sequence":
+        log_w = diff.sum(-1)
+    elif kind == "geometric":
+        log_w = diff.sum(-1) / m.sum(-1).clamp(min=1.0)
+    elif kind == "token":
+        log_w = diff
+    else:
+        raise ValueError(f"unknown ratio kind {kind}")
+    return log_w.clamp(-LOG_RATIO_BOUND, LOG_RATIO_BOUND)
+
+
+def importance_ratio(logp_new, logp_old, step_mask, kind: str) -> torch.Tensor:
+    """The importance ratio of each sub-trajectory, from per-step log-probs [B, L] and mask [B, L].
+
+    sequence  (Eq. grpo_advantage): exp(sum_t log pi - sum_t log pi_old)             -> [B]
+    geometric (GSPO's geometric mean): exp(mean_t (log pi - log pi_old))              -> [B]
+    token     (standard GRPO, Eq. originegrpoadv): exp(log pi_t - log pi_old_t)       -> [B, L]
+    The log-ratio is clamped to +-LOG_RATIO_BOUND before exp, so no ratio is inf or 0 (see the constant).
+    """
+    return torch.exp(log_importance_ratio(logp_new, logp_old, step_mask, kind))
+
+
+def clipped_objective(ratio, adv, clip_eps: float, step_mask, dual_clip: Optional[float] = None):
+    """PPO's clipped surrogate min(w A, clip(w, 1-eps, 1+eps) A), averaged; and the clip fraction.
+
+    A sequence-level ratio [B] is one term per sub-trajectory. A token-level ratio [B, L] is
+    averaged over each sub-trajectory's valid steps, then over the batch (Eq. originegrpoadv).
+    With ``dual_clip`` c (an argument, not the paper's: dual-clip PPO, Ye et al. 2020) a term with
+    A < 0 is bounded below by c A, so a negative-advantage entry whose ratio grew past c (a stale
+    FIFO entry, typically) adds no gradient instead of one of size w |A|.
+    """
+    a = adv if ratio.dim() == 1 else adv[:, None]
+    surrogate = torch.minimum(ratio * a, ratio.clamp(1 - clip_eps, 1 + clip_eps) * a)
+    if dual_clip is not None:
+        surrogate = torch.where(a < 0, torch.maximum(surrogate, dual_clip * a), surrogate)
+    if ratio.dim() == 1:
+        clipped = ((ratio - 1).abs() > clip_eps).float()
+        return surrogate.mean(), clipped.mean()
+    m = step_mask.to(ratio.dtype)
+    per_traj = (surrogate * m).sum(-1) / m.sum(-1).clamp(min=1.0)
+    clipped = (((ratio - 1).abs() > clip_eps).float() * m).sum() / m.sum()
+    return per_traj.mean(), clipped
 
 
 def grpo_update_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, args: Args, target_entropy: float,
@@ -632,13 +633,14 @@ def grpo_update_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
     return {k: float(v.detach()) for k, v in stats.items()}
 
 
-def append_fifo(buffer: Optional[dict], new: dict, capacity: int) -> dict:
-    """FIFO of dict-of-tensors: append rows, keep the newest ``capacity``."""
-    if buffer is None:
-        return {k: v[-capacity:] for k, v in new.items()}
-    return {k: torch.cat([buffer[k], new[k]])[-capacity:] for k in buffer}
+def divergence_bounds(stats: dict, target_entropy: float) -> dict:
+    """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: no update ran)."""
+    act_dim = -target_entropy
+    return {"train/kl": (stats.get("train/kl"), None, MAX_KL_PER_DIM * act_dim),
+            "train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * act_dim, None)}  # fmt: skip
 
 
+# ---- Evaluation: the mean action at g_online
 @torch.no_grad()
 def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device, bf16):
     """n_episodes in parallel with the mean action at target_return; returns (returns, lengths)."""
@@ -651,13 +653,6 @@ def evaluate(model, env_id, n_episodes, target_return, context, state_mean, stat
     rec = rollout(model, envs, window, obs, rtg, 0, 0, 1.0, state_mean, state_std, rtg_scale, bf16, until_done=True)
     envs.close()
     return rec["return"], rec["env_steps"]
-
-
-def divergence_bounds(stats: dict, target_entropy: float) -> dict:
-    """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: no update ran)."""
-    act_dim = -target_entropy
-    return {"train/kl": (stats.get("train/kl"), None, MAX_KL_PER_DIM * act_dim),
-            "train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * act_dim, None)}  # fmt: skip
 
 
 if __name__ == "__main__":
@@ -800,7 +795,7 @@ if __name__ == "__main__":
                 # token_t - token_at_episode_end: subtract the final token from every RTG token.
                 # pi_old(a | s, g_actual) is then stored below: the mismatch section 3.1 describes.
                 chunks["w_rtg"] = hindsight_relabel(chunks["w_rtg"], rec["final_rtg"], args.rtg_scale)
-        logp_mismatch = store_old_log_probs(model, chunks)  # pi_old by the update's own function (issue 8, 2)
+        logp_mismatch = store_old_log_probs(model, chunks)  # pi_old by the update's own function
         chunks["born"] = torch.full((chunks["step_mask"].shape[0],), iteration, dtype=torch.long, device=device)
         env_steps += rec_steps
         adv, keep = group_advantages(group_rewards, args.delta_r)  # [n_groups, G]
