@@ -1,23 +1,23 @@
-"""Q-guided GRPO-DT: online finetuning of a Decision Transformer with GRPO, scored by a TD3 critic.
+"""Q-guided GRPO-DT: online finetuning of a Decision Transformer with GRPO, actions scored by a TD3 critic.
 
-Follows section 3.3.1 ("Q-Guided GRPO-DT") of "Online Finetuning Decision Transformers with Pure
-RL Gradients" (Luo & Zhu): Algorithm 1 without its reset operation (line 6). Where GRPO-DT
-restores G environments to a reset point and rolls each out, this variant samples G actions from
-the current policy at a buffered (state, RTG) and scores each with a learned Q-function,
-R(a_i) = Q(s, a_i). Each iteration:
+Section 3.3.1 ("Q-Guided GRPO-DT") of "Online Finetuning Decision Transformers with Pure RL Gradients" (Luo & Zhu):
+Algorithm 1 without the reset operation of its line 6. Instead of rolling out G sub-trajectories from a reset point,
+G actions sampled from the current policy at a buffered (state, RTG) are scored by a critic, R(a_i) = Q(s, a_i). The
+critic is TD3's (Fujimoto et al. 2018) as ODT+TD3 trains it (the paper's appendix: "largely follows" Yan et al.).
+The functions appear in the order the run calls them:
 
-  1. roll out N_full full trajectories with the current stochastic policy at g_online into a FIFO
-     replay of 32 trajectories (no hindsight return relabeling, no environment resets);
-  2. train a twin TD3 critic Q(s, a) on the replay's transitions as ODT+TD3 does (target policy
-     smoothing, clipped double Q, Polyak targets; the target action comes from a Polyak copy of
-     the DT at the next step's context window);
-  3. sample 16 trajectories with p(tau) proportional to |tau|, K=4 points in each by active
-     sampling; at each point draw G actions, score them with Q, group-normalise (Eq.
-     normalization), drop members within Delta_r of the group mean, push the one-step
-     "sub-trajectories" (window, action, old log-prob, advantage) into a FIFO of 2048;
-  4. a few policy updates with the GRPO objective (Eq. grpo_advantage; one step, so the
-     sequence-level ratio is the token ratio), PPO clipping, -beta KL(pi || pi_ref) and an
-     adaptive entropy bonus kappa * H with H >= -dim(A).
+  0. before iteration 1: the critic pretrains on the offline data, the pretrained DT as its target policy
+     (pretrain_critic);
+  1. line 2: N_full full trajectories with the stochastic policy at g_online into a FIFO replay of 32 (run_episodes; no
+     hindsight relabeling, no resets); they join the critic's offline-seeded replay and the critic trains on it
+     (critic_updates: target policy smoothing, clipped double Q, Polyak targets, a' from a Polyak copy of the DT);
+  2. lines 3-5: 16 trajectories with p(tau) proportional to |tau|, K = 4 points in each by active sampling
+     (choose_points);
+  3. line 6 without the reset: G actions at each point, R(a_i) = min(Q1, Q2)(s, a_i) (q_scored_groups);
+  4. lines 7-8: Eq. (normalization), the Delta_r filter, a FIFO of 2048 one-step sub-trajectories (push_groups);
+  5. line 10: GRPO updates, Eq. (grpo_advantage) (one step, so the sequence-level ratio is the token ratio), PPO
+     clipping, -beta KL(pi || pi_ref) and an adaptive entropy bonus kappa * H with H >= -dim(A) (policy_updates);
+  6. evaluation with the mean action (evaluate; --protocol-* and --eval-stochastic add the study's, common/evaluation).
 
 Implementation details with where each comes from: docs/q_grpo_dt.md.
 
@@ -106,7 +106,7 @@ PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
 PRESET_UNUSED = ("c_offline", "l_traj", "l_eval", "gamma", "learning_rate", "kappa_init")
 # Paper appendix: 1 full trajectory per iteration on MuJoCo and AntMaze, 5 on Adroit.
 N_FULL = {"mujoco": 1, "adroit": 5, "antmaze": 1}
-# ODT+TD3's critic conventions (REFERENCE.md section 2), per benchmark group.
+# ODT+TD3's critic conventions (Yan et al.'s ODT+TD3 code, main.py), per benchmark group.
 CRITIC_LR = {"mujoco": 1e-3, "adroit": 2e-4, "antmaze": 2e-4}
 CRITIC_GAMMA = {"mujoco": 0.99, "adroit": 0.99, "antmaze": 0.998}
 CRITIC_LAYER_NORM = {"mujoco": False, "adroit": True, "antmaze": True}  # parameter-free, hidden layers
@@ -198,7 +198,7 @@ class Args:
     sub_buffer_size: int = 2048
     """one-step sub-trajectory FIFO buffer (paper: 2048)"""
     n_updates: int = 8
-    """policy optimizer steps per iteration, each on n_batch entries (REFERENCE.md: '8 x 256')"""
+    """policy optimizer steps per iteration, each on n_batch entries (paper, section 4: '8 x 256')"""
     n_batch: Optional[int] = None
     """entries per policy optimizer step, drawn uniformly from the buffer (preset)"""
     c_online: Optional[int] = None
@@ -224,7 +224,7 @@ class Args:
     grad_clip: float = 0.5
     """policy gradient-norm clip (paper's common table)"""
 
-    # The TD3 critic (paper appendix: "largely follows the practice of ODT+TD3"; REFERENCE.md section 2)
+    # The TD3 critic (paper appendix: "largely follows the practice of" ODT+TD3; Yan et al.'s ODT+TD3 code, main.py)
     critic_pretrain_steps: Optional[int] = None
     """critic updates on the offline data before finetuning, target policy = the pretrained DT (preset)"""
     critic_replay_size: Optional[int] = None
@@ -297,37 +297,21 @@ def validate_args(args: Args) -> None:
         check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
 
 
-# ALGO LOGIC: the TD3 critic (ODT+TD3's conventions, REFERENCE.md section 2)
+def offline_dataset_path(dataset_path: Optional[str], dataset_source: Optional[str]) -> Optional[str]:
+    """The offline data's file: --dataset-path, else the file the checkpoint was pretrained on, if it names one."""
+    if dataset_path is not None:
+        return dataset_path
+    for prefix in ("d4rl-hdf5:", "d4rl-cache:", "generated:"):
+        if (dataset_source or "").startswith(prefix):
+            path = dataset_source[len(prefix) :].split(" (")[0]
+            if os.path.isfile(path):
+                return path
+    return None
 
 
-def make_critic(env_id: str, hidden: int) -> TwinCritic:
-    """The twin critic of a dataset: LayerNorm off on MuJoCo, on on Adroit and AntMaze."""
-    spec = get_spec(env_id)
-    return TwinCritic(spec.obs_dim, spec.act_dim, hidden, CRITIC_LAYER_NORM[spec.domain])
-
-
-def critic_step(critic, critic_target, critic_optimizer, batch: dict, gamma: float, policy_noise: float,
-                noise_clip: float, noise: Optional[torch.Tensor] = None,
-                where: str = "a critic step") -> dict:  # fmt: skip
-    """One TD3 critic update on a batch of transitions; then the target critic's Polyak step is the caller's.
-
-    batch: state [B, obs] (normalised), action [B, act], reward [B] (transformed), terminated [B] bool,
-    next_state [B, obs], next_mean_action [B, act] (the target policy's mean action at s'). Loss:
-    MSE(Q1, y) + MSE(Q2, y), y = ``td3_target``. Returns the losses, mean Q1, and y [B].
-    """
-    y = td3_target(critic_target, batch["next_state"], batch["next_mean_action"], batch["reward"],
-                   batch["terminated"], gamma, policy_noise, noise_clip, noise)  # fmt: skip
-    q1, q2 = critic(batch["state"], batch["action"])
-    q1_loss, q2_loss = F.mse_loss(q1, y), F.mse_loss(q2, y)
-    critic_optimizer.zero_grad(set_to_none=True)
-    (q1_loss + q2_loss).backward()
-    check_finite(where, q1_loss=q1_loss, q2_loss=q2_loss)  # before the step: a NaN never reaches the weights
-    critic_optimizer.step()
-    return {"q1_loss": q1_loss.item(), "q2_loss": q2_loss.item(), "q_mean": q1.mean().item(),
-            "target_mean": y.mean().item(), "y": y}  # fmt: skip
-
-
-# ALGO LOGIC: the critic's transition replay (offline data first, then the online trajectories)
+# ALGO LOGIC: before line 1, the critic learns the pretrained DT's Q-function on the offline data (docs/q_grpo_dt.md
+# item 15): TD3 (Fujimoto et al. 2018) with the conventions of Yan et al.'s ODT+TD3 code, main.py, which the paper's
+# appendix says the critic "largely follows"
 
 
 def transition_record(states, actions, rtg, rewards, terminated: bool) -> dict:
@@ -358,15 +342,6 @@ def offline_records(trajectories: list[dict], state_mean, state_std, rtg_scale: 
         records.append(transition_record(states, t["actions"], rtg, transform_reward(family, t["rewards"]),
                                          bool(t["terminals"][-1])))  # fmt: skip
     return records
-
-
-def episode_record(episode: dict, family: str) -> dict:
-    """An online episode of ``run_episodes`` as a critic-replay trajectory (its stored windows' newest rows)."""
-    w, fw = episode["windows"], episode["final_window"]
-    states = np.concatenate([w["states"][:, -1], fw["states"][-1:]])
-    rtg = np.concatenate([w["rtg"][:, -1, 0], fw["rtg"][-1:, 0]])
-    return transition_record(states, episode["actions"], rtg, transform_reward(family, episode["rewards"]),
-                             episode["terminated"])  # fmt: skip
 
 
 def seed_critic_replay(records: list[dict], size: int) -> list[dict]:
@@ -439,12 +414,39 @@ def next_mean_actions(policy, flat: dict, idx: np.ndarray, context: int, device)
     return tanh_gaussian_mean_action(mu)
 
 
+def make_critic(env_id: str, hidden: int) -> TwinCritic:
+    """The twin critic of a dataset: LayerNorm off on MuJoCo, on on Adroit and AntMaze."""
+    spec = get_spec(env_id)
+    return TwinCritic(spec.obs_dim, spec.act_dim, hidden, CRITIC_LAYER_NORM[spec.domain])
+
+
+def critic_step(critic, critic_target, critic_optimizer, batch: dict, gamma: float, policy_noise: float,
+                noise_clip: float, noise: Optional[torch.Tensor] = None,
+                where: str = "a critic step") -> dict:  # fmt: skip
+    """One TD3 critic update on a batch of transitions; then the target critic's Polyak step is the caller's.
+
+    batch: state [B, obs] (normalised), action [B, act], reward [B] (transformed), terminated [B] bool,
+    next_state [B, obs], next_mean_action [B, act] (the target policy's mean action at s'). Loss:
+    MSE(Q1, y) + MSE(Q2, y), y = ``td3_target``. Returns the losses, mean Q1, and y [B].
+    """
+    y = td3_target(critic_target, batch["next_state"], batch["next_mean_action"], batch["reward"],
+                   batch["terminated"], gamma, policy_noise, noise_clip, noise)  # fmt: skip
+    q1, q2 = critic(batch["state"], batch["action"])
+    q1_loss, q2_loss = F.mse_loss(q1, y), F.mse_loss(q2, y)
+    critic_optimizer.zero_grad(set_to_none=True)
+    (q1_loss + q2_loss).backward()
+    check_finite(where, q1_loss=q1_loss, q2_loss=q2_loss)  # before the step: a NaN never reaches the weights
+    critic_optimizer.step()
+    return {"q1_loss": q1_loss.item(), "q2_loss": q2_loss.item(), "q_mean": q1.mean().item(),
+            "target_mean": y.mean().item(), "y": y}  # fmt: skip
+
+
 def pretrain_critic(critic, critic_target, critic_optimizer, policy, flat: dict, steps: int, batch_size: int,
                     context: int, gamma: float, policy_noise: float, noise_clip: float, tau: float, rng,
                     device) -> dict:  # fmt: skip
     """Train the critic on the offline transitions before finetuning, the pretrained DT as TD3's target policy.
 
-    As ODT+TD3 trains its critic during pretraining (REFERENCE.md section 2). The DT does not change
+    As ODT+TD3 trains its critic during pretraining (Yan et al.'s code, main.py). The DT does not change
     here, so its Polyak copy equals it and its mean action at every s' is computed once, in chunks;
     the steps are then ``critic_step`` with the target critic's Polyak update. Returns the mean
     losses of the last 10% of the steps.
@@ -469,43 +471,7 @@ def pretrain_critic(critic, critic_target, critic_optimizer, policy, flat: dict,
     return {f"critic_pretrain/{k}": float(np.mean(v)) for k, v in tail.items() if v}
 
 
-# ALGO LOGIC: the GRPO side (as in grpo_dt.py, with Q-scored groups instead of reset rollouts)
-
-
-def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (normalization): A = (r - group mean) / group std, per group; and the Delta_r filter.
-
-    rewards [n_groups, G] (here R(a_i) = Q(s, a_i)) -> (advantages [n_groups, G], keep [n_groups, G]
-    bool). A member is kept when |r - mean| > delta_r. The std is the unbiased sample std, as in
-    grpo_dt.py. A group with zero spread gets advantage 0 (no NaN) and is dropped whole.
-    """
-    mean = rewards.mean(axis=1, keepdims=True)
-    std = rewards.std(axis=1, ddof=1, keepdims=True)
-    centred = rewards - mean
-    adv = np.divide(centred, std, out=np.zeros_like(centred), where=std > 0)
-    keep = np.abs(centred) > delta_r
-    return adv, keep
-
-
-def active_sampling_probs(variance: np.ndarray) -> np.ndarray:
-    """Paper section 3.2: p_h = softmax_h(sigma_h^2), sigma_h^2 = mean over action dims of the variance.
-
-    variance [T, act_dim] -> p [T].
-    """
-    score = variance.mean(axis=1)
-    z = np.exp(score - score.max())  # softmax, shifted for stability
-    return z / z.sum()
-
-
-def clipped_objective(ratio, adv, clip_eps: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """PPO's clipped surrogate min(w A, clip(w, 1-eps, 1+eps) A), averaged; and the clip fraction.
-
-    One-step sub-trajectories: the sequence-level ratio of Eq. (grpo_advantage) is the ratio of
-    the single action, ratio [B].
-    """
-    surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
-    clipped = ((ratio - 1).abs() > clip_eps).float()
-    return surrogate.mean(), clipped.mean()
+# ALGO LOGIC: Algorithm 1 line 2, full trajectories with the current stochastic policy (no relabeling, no resets)
 
 
 @torch.no_grad()
@@ -562,6 +528,57 @@ def run_episodes(model, env_id, n, seed, g_online, context, state_mean, state_st
     return episodes, env_steps
 
 
+def episode_record(episode: dict, family: str) -> dict:
+    """An online episode of ``run_episodes`` as a critic-replay trajectory (its stored windows' newest rows)."""
+    w, fw = episode["windows"], episode["final_window"]
+    states = np.concatenate([w["states"][:, -1], fw["states"][-1:]])
+    rtg = np.concatenate([w["rtg"][:, -1, 0], fw["rtg"][-1:, 0]])
+    return transition_record(states, episode["actions"], rtg, transform_reward(family, episode["rewards"]),
+                             episode["terminated"])  # fmt: skip
+
+
+# ALGO LOGIC: the critic follows the replay each iteration (TD3), so that Q_phi_t scores the current policy's actions
+
+
+def critic_updates(critic, critic_target, critic_optimizer, policy_target, policy, critic_replay: list[dict],
+                   steps: int, batch_size: int, context: int, gamma: float, policy_noise: float, noise_clip: float,
+                   tau: float, rng, device, where: str, done: int) -> dict:  # fmt: skip
+    """``steps`` TD3 steps on the critic's replay; ``done`` steps came before them in the run, ``where`` says when.
+
+    a' is the mean action of the Polyak copy of the DT on the window that ends at s' (the next step's window). After
+    each step both targets follow (docs/q_grpo_dt.md item 7: at the critic's step rate). Returns critic/* means.
+    """
+    flat = flatten_records(critic_replay)
+    n_trans = len(flat["rows"])
+    crit = {"q1_loss": [], "q2_loss": [], "q_mean": [], "target_mean": []}
+    critic.train()
+    for step in range(steps):
+        idx = rng.integers(n_trans, size=batch_size)
+        batch = transition_batch(flat, idx, device)
+        batch["next_mean_action"] = next_mean_actions(policy_target, flat, idx, context, device)
+        out = critic_step(critic, critic_target, critic_optimizer, batch, gamma, policy_noise, noise_clip,
+                          where=f"{where}, critic step {done + step + 1}")  # fmt: skip
+        polyak_update(critic_target, critic, tau, lerp=False)
+        polyak_update(policy_target, policy, tau, lerp=False)
+        for key in crit:
+            crit[key].append(out[key])
+    critic.eval()
+    return {**{f"critic/{k}": float(np.mean(v)) for k, v in crit.items() if v}, "critic/replay_transitions": n_trans}
+
+
+# ALGO LOGIC: Algorithm 1 lines 3-5, the (state, RTG) points: trajectories by length, points by action variance
+
+
+def active_sampling_probs(variance: np.ndarray) -> np.ndarray:
+    """Paper section 3.2: p_h = softmax_h(sigma_h^2), sigma_h^2 = mean over action dims of the variance.
+
+    variance [T, act_dim] -> p [T].
+    """
+    score = variance.mean(axis=1)
+    z = np.exp(score - score.max())  # softmax, shifted for stability
+    return z / z.sum()
+
+
 @torch.no_grad()
 def choose_points(model, replay, n_traj, k, rng, mode, device) -> list[tuple[int, int]]:
     """Algorithm 1 lines 3-5: trajectories with p proportional to length, then K steps in each.
@@ -590,6 +607,9 @@ def point_windows(points, replay, device) -> dict:
     return {k: torch.as_tensor(np.stack([r[k] for r in rows]), device=device) for k in rows[0]}
 
 
+# ALGO LOGIC: line 6 without the reset (section 3.3.1): G actions at each point, scored R(a_i) = Q(s_h, a_i)
+
+
 @torch.no_grad()
 def q_scored_groups(model, critic, windows: dict, group_size: int, q_score: str) -> dict:
     """Section 3.3.1: G actions a_i ~ pi(. | s_h, g_h) at each point, R(a_i) = Q(s_h, a_i).
@@ -616,16 +636,24 @@ def q_scored_groups(model, critic, windows: dict, group_size: int, q_score: str)
     }
 
 
-def offline_dataset_path(dataset_path: Optional[str], dataset_source: Optional[str]) -> Optional[str]:
-    """The offline data's file: --dataset-path, else the file the checkpoint was pretrained on, if it names one."""
-    if dataset_path is not None:
-        return dataset_path
-    for prefix in ("d4rl-hdf5:", "d4rl-cache:", "generated:"):
-        if (dataset_source or "").startswith(prefix):
-            path = dataset_source[len(prefix) :].split(" (")[0]
-            if os.path.isfile(path):
-                return path
-    return None
+# ALGO LOGIC: lines 7-8, the group advantages (Eq. normalization), the Delta_r filter and the sub-trajectory FIFO;
+# group_advantages, active_sampling_probs, append_fifo and clipped_objective are grpo_dt.py's, copied so that this
+# script reads alone (tests/test_common_pieces.py holds the copies equal)
+
+
+def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (normalization): A = (r - group mean) / group std, per group; and the Delta_r filter.
+
+    rewards [n_groups, G] (here R(a_i) = Q(s, a_i)) -> (advantages [n_groups, G], keep [n_groups, G]
+    bool). A member is kept when |r - mean| > delta_r. The std is the unbiased sample std, as in
+    grpo_dt.py. A group with zero spread gets advantage 0 (no NaN) and is dropped whole.
+    """
+    mean = rewards.mean(axis=1, keepdims=True)
+    std = rewards.std(axis=1, ddof=1, keepdims=True)
+    centred = rewards - mean
+    adv = np.divide(centred, std, out=np.zeros_like(centred), where=std > 0)
+    keep = np.abs(centred) > delta_r
+    return adv, keep
 
 
 def append_fifo(buffer: Optional[dict], new: dict, capacity: int) -> dict:
@@ -635,9 +663,54 @@ def append_fifo(buffer: Optional[dict], new: dict, capacity: int) -> dict:
     return {k: torch.cat([buffer[k], new[k]])[-capacity:] for k in buffer}
 
 
+def push_groups(sub_buffer: Optional[dict], groups: dict, delta_r: float, capacity: int,
+                device) -> tuple[Optional[dict], dict]:  # fmt: skip
+    """Lines 7-8 on ``q_scored_groups``' output: advantages, the Delta_r filter, the kept entries into the FIFO.
+
+    Returns the buffer and the iteration's sub/* statistics.
+    """
+    group_q = groups["q"]  # [n_points, G] raw Q values
+    adv, keep = group_advantages(group_q, delta_r)  # [n_points, G]
+    keep_idx = torch.as_tensor(np.flatnonzero(keep.reshape(-1)), device=device)
+    entries = {k: v for k, v in groups.items() if k != "q"}
+    entries["advantage"] = torch.as_tensor(adv.reshape(-1), dtype=torch.float32, device=device)
+    if len(keep_idx):
+        sub_buffer = append_fifo(sub_buffer, {k: v[keep_idx] for k, v in entries.items()}, capacity)
+    return sub_buffer, {
+        "sub/q_mean": float(group_q.mean()), "sub/q_group_std": float(group_q.std(1, ddof=1).mean()),
+        "sub/kept_fraction": float(keep.mean()), "sub/filtered_fraction": 1.0 - float(keep.mean()),
+        "sub/advantage_abs_mean": float(np.abs(adv[keep]).mean()) if keep.any() else 0.0,
+        "sub/buffer_size": 0 if sub_buffer is None else int(sub_buffer["advantage"].shape[0]),
+    }  # fmt: skip
+
+
+def probe_groups(model, critic, offline_flat: dict, n_points: int, context: int, group_size: int, q_score: str,
+                 delta_r: float, rng, device) -> dict:  # fmt: skip
+    """Row 0's sub/* statistics: lines 6-7 on groups the pretrained critic scores at n_points offline points."""
+    probe = offline_flat["rows"][rng.integers(len(offline_flat["rows"]), size=n_points)]
+    q = q_scored_groups(model, critic, gather_windows(offline_flat, probe, context, device), group_size, q_score)["q"]
+    _, keep = group_advantages(q, delta_r)
+    return {"sub/kept_fraction": float(keep.mean()), "sub/q_mean": float(q.mean()),
+            "sub/q_group_std": float(q.std(1, ddof=1).mean())}  # fmt: skip
+
+
+# ALGO LOGIC: line 10, the GRPO policy updates (Eq. grpo_advantage; one step, so sequence ratio = token ratio)
+
+
 def entry_policy(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """(mu, log_std) [B, act_dim] of the model on the buffer entries' windows."""
     return policy_on_windows(model, {k[2:]: v for k, v in batch.items() if k.startswith("w_")})
+
+
+def clipped_objective(ratio, adv, clip_eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """PPO's clipped surrogate min(w A, clip(w, 1-eps, 1+eps) A), averaged; and the clip fraction.
+
+    One-step sub-trajectories: the sequence-level ratio of Eq. (grpo_advantage) is the ratio of
+    the single action, ratio [B].
+    """
+    surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
+    clipped = ((ratio - 1).abs() > clip_eps).float()
+    return surrogate.mean(), clipped.mean()
 
 
 def grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, clip_eps: float, kl_beta: float,
@@ -673,12 +746,50 @@ def grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
             "surrogate": surrogate.item()}  # fmt: skip
 
 
+def policy_updates(model, ref_model, optimizer, kappa_optimizer, sub_buffer: Optional[dict], n_updates: int,
+                   n_batch: int, clip_eps: float, kl_beta: float, target_entropy: float, grad_clip: float,
+                   ref_update_every: int, rng, device, where: str, done: int) -> tuple[dict, int]:  # fmt: skip
+    """Line 10: n_updates steps, each on n_batch entries drawn uniformly without replacement from the buffer.
+
+    pi_ref <- pi after every ref_update_every-th update of the run (paper section 2; ``done`` updates before these).
+    Returns the train/* means and the run's update count.
+    """
+    model.train()  # dropout is 0, so train() and eval() compute the same function
+    upd: dict[str, list] = {}
+    for _ in range(n_updates if sub_buffer is not None else 0):
+        size = sub_buffer["advantage"].shape[0]
+        idx = torch.as_tensor(rng.choice(size, size=min(n_batch, size), replace=False), device=device)
+        batch = {k: v[idx] for k, v in sub_buffer.items()}
+        out = grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch, clip_eps, kl_beta, target_entropy,
+                               grad_clip, where=f"{where}, update {done + 1}")  # fmt: skip
+        done += 1
+        if done % ref_update_every == 0:  # the slow reference
+            ref_model.load_state_dict(model.state_dict())
+        for key, val in out.items():
+            upd.setdefault(key, []).append(val)
+    return {f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v}, done
+
+
 def divergence_bounds(stats: dict, target_entropy: float) -> dict:
     """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: no update ran)."""
     act_dim = -target_entropy
     return {"train/kl": (stats.get("train/kl"), None, MAX_KL_PER_DIM * act_dim),
             "train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * act_dim, None),
             "train/ratio_mean": (stats.get("train/ratio_mean"), *RATIO_MEAN_BOUNDS)}  # fmt: skip
+
+
+# ALGO LOGIC: evaluation after each iteration's updates (mean action at g_online, c_online)
+
+
+def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
+             bf16: bool = False) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """n_episodes with the mean action through the rollouts' own ``run_episodes``: raw returns [n], lengths [n].
+
+    common.evaluation.evaluate's protocol (tests/test_common_pieces.py holds the two equal).
+    """
+    episodes, _ = run_episodes(model, env_id, n_episodes, seed, target_return, context, state_mean, state_std,
+                               rtg_scale, device, deterministic=True, bf16=bf16)  # fmt: skip
+    return np.array([e["return"] for e in episodes]), np.array([e["length"] for e in episodes])
 
 
 if __name__ == "__main__":
@@ -694,7 +805,7 @@ if __name__ == "__main__":
             download_d4rl(args.env_id)  # before the pretraining's cache key, which names the data the pretraining finds
         ckpt_file = pretrained_checkpoint(args.env_id, args.seed, args.pretrain_flags, args.pretrained_path, args.cuda)
         pre_source = torch.load(ckpt_file, map_location="cpu", weights_only=False).get("dataset_source")
-        # the offline data: the critic pretrains on it and its transition replay starts with it (section 5)
+        # the offline data: the critic pretrains on it and its replay starts with it (docs/q_grpo_dt.md item 15)
         offline, offline_source = load_trajectories(args.env_id, offline_dataset_path(args.dataset_path, pre_source),
                                                     args.minari_download, args.generated_steps, args.seed)  # fmt: skip
     except (DatasetError, UserError) as e:
@@ -713,7 +824,7 @@ if __name__ == "__main__":
     model, pre = load_checkpoint(ckpt_file, device)
     if pre["dataset"] != args.env_id:
         sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
-    if model.cfg.backbone != "dt":  # its RTG conditioning assumes the DT (issue 11: a Reinformer is grpo_dt.py's)
+    if model.cfg.backbone != "dt":  # the critic's windows and RTG tokens are the DT's (grpo_dt.py takes a Reinformer)
         sys.exit(f"error: {ckpt_file} holds a {model.cfg.backbone} model; Q-guided GRPO-DT finetunes DTs only")
     state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
     state_std = np.asarray(pre["state_std"], dtype=np.float32)
@@ -744,35 +855,32 @@ if __name__ == "__main__":
     env_steps, n_policy_updates, n_critic_updates = 0, 0, 0
 
     # TRY NOT TO MODIFY: resume (buffers, critic, targets, optimizers, RNG and counters included)
+    resumed = {"ref_model_state": ref_model, "policy_target_state": policy_target, "critic_state": critic,
+               "critic_target_state": critic_target, "optimizer": optimizer, "kappa_optimizer": kappa_optimizer,
+               "critic_optimizer": critic_optimizer}  # fmt: skip
     start_iter, ck = run.start(rng, device)
     if ck is not None:
         model.load_state_dict(ck["model_state"])
-        ref_model.load_state_dict(ck["ref_model_state"])
-        policy_target.load_state_dict(ck["policy_target_state"])
-        critic.load_state_dict(ck["critic_state"])
-        critic_target.load_state_dict(ck["critic_target_state"])
-        optimizer.load_state_dict(ck["optimizer"])
-        kappa_optimizer.load_state_dict(ck["kappa_optimizer"])
-        critic_optimizer.load_state_dict(ck["critic_optimizer"])
+        for key, obj in resumed.items():
+            obj.load_state_dict(ck[key])
         apply_learning_rate(optimizer, args.learning_rate)  # this run's rates, not the saved ones
         apply_learning_rate(kappa_optimizer, args.kappa_lr)
         apply_learning_rate(critic_optimizer, args.critic_lr)
         replay, sub_buffer, critic_replay = ck["replay"], ck["sub_buffer"], ck["critic_replay"]
         env_steps, n_policy_updates, n_critic_updates = ck["env_steps"], ck["n_policy_updates"], ck["n_critic_updates"]
 
-    def evaluate() -> np.ndarray:
-        """eval_episodes in parallel with the mean action at g_online; returns the raw returns."""
-        episodes, _ = run_episodes(model, args.env_id, args.eval_episodes, args.seed + EVAL_SEED_OFFSET, args.g_online,
-                                   args.c_online, state_mean, state_std, args.rtg_scale, device, deterministic=True,
-                                   bf16=args.bf16)  # fmt: skip
-        return np.array([e["return"] for e in episodes])
+    def native_evaluation(iteration: int) -> np.ndarray:
+        """eval_episodes with the mean action at (c_online, g_online); the raw returns, checked finite."""
+        returns, _ = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
+                              state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
+        check_finite(f"iteration {iteration}", eval_return=returns)  # nothing non-finite is logged
+        return returns
 
     if start_iter == 0:  # the pretrained policy's score, the critic pretrained on the offline data
-        returns = evaluate()
-        check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
+        returns = native_evaluation(0)
         score = float(spec.normalized_score(returns).mean())
         print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
-        # ALGO LOGIC: the critic learns the pretrained DT's Q on the offline data first (decision, section 5)
+        # ALGO LOGIC: the critic learns the pretrained DT's Q on the offline data first (docs/q_grpo_dt.md item 15)
         t0 = time.time()
         row0 = {}
         if args.critic_pretrain_steps > 0:
@@ -780,19 +888,9 @@ if __name__ == "__main__":
                                    args.critic_pretrain_steps, args.critic_batch, args.c_online, args.critic_gamma,
                                    args.policy_noise, args.noise_clip, args.tau, rng, device)  # fmt: skip
         n_critic_updates += args.critic_pretrain_steps
-        # the Delta_r filter on groups scored by the pretrained critic at offline points (logged as sub/*)
-        probe = rng.integers(len(offline_flat["rows"]), size=args.n_traj_sample * args.n_score_points)
-        probe_windows = gather_windows(offline_flat, offline_flat["rows"][probe], args.c_online, device)
-        probe_q = q_scored_groups(model, critic, probe_windows, args.group_size, args.q_score)["q"]
-        _, probe_keep = group_advantages(probe_q, args.delta_r)
-        row0.update(
-            {
-                "sub/kept_fraction": float(probe_keep.mean()),
-                "sub/q_mean": float(probe_q.mean()),
-                "sub/q_group_std": float(probe_q.std(1, ddof=1).mean()),
-                "time/critic_pretrain": time.time() - t0,
-            }
-        )
+        row0.update(probe_groups(model, critic, offline_flat, args.n_traj_sample * args.n_score_points, args.c_online,
+                                 args.group_size, args.q_score, args.delta_r, rng, device))  # fmt: skip
+        row0["time/critic_pretrain"] = time.time() - t0
         print(f"critic pretrained on the offline data ({args.critic_pretrain_steps} steps, {time.time() - t0:.0f}s): "
               + "  ".join(f"{k} {v:.4f}" for k, v in row0.items()))  # fmt: skip
         run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean()),
@@ -812,31 +910,16 @@ if __name__ == "__main__":
         env_steps += steps  # the only environment interaction of an iteration
         times["full_rollouts"] = time.time() - t0
 
-        # ALGO LOGIC: the TD3 critic on its replay's transitions: offline ones first, the online trajectories pushed
+        # ALGO LOGIC: the TD3 critic on its replay: offline trajectories first, the online ones pushed after them
         t0 = time.time()
-        critic_replay += [episode_record(e, spec.family) for e in new_trajs]
-        critic_replay = critic_replay[-args.critic_replay_size :]
-        flat = flatten_records(critic_replay)
-        n_trans = len(flat["rows"])
-        crit = {"q1_loss": [], "q2_loss": [], "q_mean": [], "target_mean": []}
-        critic.train()
-        for _ in range(args.critic_steps):
-            idx = rng.integers(n_trans, size=args.critic_batch)
-            batch = transition_batch(flat, idx, device)
-            # a' from the Polyak copy of the DT on the window that ends at s' (the next step's window)
-            batch["next_mean_action"] = next_mean_actions(policy_target, flat, idx, args.c_online, device)
-            out = critic_step(critic, critic_target, critic_optimizer, batch, args.critic_gamma, args.policy_noise,
-                              args.noise_clip,
-                              where=f"iteration {iteration}, critic step {n_critic_updates + 1}")  # fmt: skip
-            polyak_update(critic_target, critic, args.tau, lerp=False)
-            polyak_update(policy_target, model, args.tau, lerp=False)  # both targets follow at the critic's step rate
-            n_critic_updates += 1
-            for key in crit:
-                crit[key].append(out[key])
-        critic.eval()
-        del flat
-        stats.update({f"critic/{k}": float(np.mean(v)) for k, v in crit.items() if v})
-        stats["critic/replay_transitions"] = int(n_trans)
+        critic_replay = (critic_replay + [episode_record(e, spec.family) for e in new_trajs])[
+            -args.critic_replay_size :
+        ]
+        stats.update(critic_updates(critic, critic_target, critic_optimizer, policy_target, model, critic_replay,
+                                    args.critic_steps, args.critic_batch, args.c_online, args.critic_gamma,
+                                    args.policy_noise, args.noise_clip, args.tau, rng, device, f"iteration {iteration}",
+                                    n_critic_updates))  # fmt: skip
+        n_critic_updates += args.critic_steps
         times["critic"] = time.time() - t0
 
         # ALGO LOGIC: lines 3-8 with Q in place of resets: points, G scored actions each, advantages, buffer
@@ -845,45 +928,24 @@ if __name__ == "__main__":
         points = choose_points(model, replay, args.n_traj_sample, args.n_score_points, rng, args.point_sampling,
                                device)  # fmt: skip
         groups = q_scored_groups(model, critic, point_windows(points, replay, device), args.group_size, args.q_score)
-        group_q = groups.pop("q")  # [n_points, G] raw Q values
-        adv, keep = group_advantages(group_q, args.delta_r)  # [n_points, G]
-        keep_idx = torch.as_tensor(np.flatnonzero(keep.reshape(-1)), device=device)
-        groups["advantage"] = torch.as_tensor(adv.reshape(-1), dtype=torch.float32, device=device)
-        if len(keep_idx):
-            sub_buffer = append_fifo(sub_buffer, {k: v[keep_idx] for k, v in groups.items()}, args.sub_buffer_size)
+        sub_buffer, sub_stats = push_groups(sub_buffer, groups, args.delta_r, args.sub_buffer_size, device)
+        stats.update(sub_stats)
         times["scoring"] = time.time() - t0
-        stats.update({
-            "sub/q_mean": float(group_q.mean()), "sub/q_group_std": float(group_q.std(1, ddof=1).mean()),
-            "sub/kept_fraction": float(keep.mean()), "sub/filtered_fraction": 1.0 - float(keep.mean()),
-            "sub/advantage_abs_mean": float(np.abs(adv[keep]).mean()) if keep.any() else 0.0,
-            "sub/buffer_size": 0 if sub_buffer is None else int(sub_buffer["advantage"].shape[0]),
-        })  # fmt: skip
 
         # ALGO LOGIC: line 10, GRPO updates (Eq. grpo_advantage; one step, so sequence ratio = token ratio)
         t0 = time.time()
-        model.train()  # dropout is 0, so train() and eval() compute the same function
-        upd: dict[str, list] = {}
-        for _ in range(args.n_updates if sub_buffer is not None else 0):
-            size = sub_buffer["advantage"].shape[0]
-            idx = torch.as_tensor(rng.choice(size, size=min(args.n_batch, size), replace=False), device=device)
-            batch = {k: v[idx] for k, v in sub_buffer.items()}
-            out = grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch, args.clip_eps, args.kl_beta,
-                                   target_entropy, args.grad_clip,
-                                   where=f"iteration {iteration}, update {n_policy_updates + 1}")  # fmt: skip
-            n_policy_updates += 1
-            if n_policy_updates % args.ref_update_every == 0:  # slow reference (paper section 2)
-                ref_model.load_state_dict(model.state_dict())
-            for key, val in out.items():
-                upd.setdefault(key, []).append(val)
-        stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v})
+        upd, n_policy_updates = policy_updates(model, ref_model, optimizer, kappa_optimizer, sub_buffer, args.n_updates,
+                                               args.n_batch, args.clip_eps, args.kl_beta, target_entropy,
+                                               args.grad_clip, args.ref_update_every, rng, device,
+                                               f"iteration {iteration}", n_policy_updates)  # fmt: skip
+        stats.update(upd)
         times["updates"] = time.time() - t0
         check_finite(f"iteration {iteration}", policy=model, critic=critic)
         check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # finite garbage
 
         # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
         t0 = time.time()
-        returns = evaluate()
-        check_finite(f"iteration {iteration}", eval_return=returns)
+        returns = native_evaluation(iteration)
         times["eval"] = time.time() - t0
         score = spec.normalized_score(returns)
 
@@ -909,10 +971,7 @@ if __name__ == "__main__":
                 eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
                 dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, env_steps=env_steps,
                 n_policy_updates=n_policy_updates, n_critic_updates=n_critic_updates,
-                ref_model_state=ref_model.state_dict(), policy_target_state=policy_target.state_dict(),
-                critic_state=critic.state_dict(), critic_target_state=critic_target.state_dict(),
-                optimizer=optimizer.state_dict(), kappa_optimizer=kappa_optimizer.state_dict(),
-                critic_optimizer=critic_optimizer.state_dict(), replay=replay, sub_buffer=sub_buffer,
+                **{key: obj.state_dict() for key, obj in resumed.items()}, replay=replay, sub_buffer=sub_buffer,
                 critic_replay=critic_replay,
             )  # fmt: skip
     print(f"checkpoint: {run.checkpoint}")

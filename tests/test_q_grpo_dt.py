@@ -11,6 +11,7 @@ import torch.nn as nn
 from helpers import HOPPER, TINY, metrics_rows, ok, run_script, script_env
 
 import q_grpo_dt
+from common.checkpoint import NonFiniteError
 from common.envs import DATASETS
 from common.model import DecisionTransformer, DTConfig
 
@@ -345,6 +346,92 @@ def test_grpo_policy_step_bounds_the_log_ratio_of_a_stale_entry():
     out = q_grpo_dt.grpo_policy_step(model, ref, opt, kopt, batch, 0.2, 0.0, -2.0, 1e9)
     assert np.isfinite(out["loss"])
     assert out["ratio_mean"] == pytest.approx((5 + math.exp(q_grpo_dt.LOG_RATIO_BOUND)) / 6, rel=1e-4)
+
+
+# ---- the loop's steps as functions: lines 7-8, the critic's and the policy's update schedules --------------------
+
+
+def test_push_groups_advantages_filter_and_fifo_by_hand():
+    """Lines 7-8: Eq. (normalization) on the Q scores, members within Delta_r of the mean dropped, the FIFO capped."""
+    q = np.array([[10.0, 12.0, 14.0, 20.0], [-3.0, -3.0, -3.0, -3.0]])
+    groups = {"w_states": torch.arange(8.0)[:, None], "actions": torch.arange(8.0)[:, None] * 10,
+              "old_logp": -torch.arange(8.0), "q": q}  # fmt: skip
+    buf, stats = q_grpo_dt.push_groups(None, groups, 2.5, 3, "cpu")
+    # group 0 keeps members 0 and 3 (|Q - 14| > 2.5), group 1 (no spread) nothing: 2 entries, in group order
+    assert buf["actions"][:, 0].tolist() == [0.0, 30.0] and buf["w_states"][:, 0].tolist() == [0.0, 3.0]
+    np.testing.assert_allclose(buf["advantage"].numpy(), np.array([-4.0, 6.0]) / math.sqrt(56 / 3), rtol=1e-6)
+    assert "q" in groups and "advantage" not in groups  # the caller's groups are left as they were
+    assert stats["sub/kept_fraction"] == 0.25 and stats["sub/filtered_fraction"] == 0.75
+    assert stats["sub/q_mean"] == pytest.approx(q.mean()) and stats["sub/buffer_size"] == 2
+    assert stats["sub/advantage_abs_mean"] == pytest.approx(5.0 / math.sqrt(56 / 3))
+    buf, stats = q_grpo_dt.push_groups(buf, groups, 2.5, 3, "cpu")  # 2 more: the oldest one leaves
+    assert buf["actions"][:, 0].tolist() == [30.0, 0.0, 30.0] and stats["sub/buffer_size"] == 3
+    nothing = {**groups, "q": np.zeros((2, 4))}  # every member dropped: the buffer is unchanged
+    same, stats = q_grpo_dt.push_groups(buf, nothing, 2.5, 3, "cpu")
+    assert same is buf and stats["sub/kept_fraction"] == 0.0 and stats["sub/advantage_abs_mean"] == 0.0
+
+
+def test_policy_updates_count_the_run_and_refresh_pi_ref_on_its_schedule():
+    """pi_ref <- pi after every ref_update_every-th update of the run, counted across iterations."""
+    model, ref, opt, kopt = make_policy(lr=0.05)
+    buf = policy_batch(model)
+    stats, done = q_grpo_dt.policy_updates(model, ref, opt, kopt, buf, 2, 4, 0.2, 1e-3, -2.0, 0.5, 3,
+                                           np.random.default_rng(0), "cpu", "iteration 1", 0)  # fmt: skip
+    assert done == 2 and set(stats) >= {"train/ratio_mean", "train/kl", "train/kappa"}
+    assert not torch.equal(ref.action_head.bias, model.action_head.bias)  # 2 updates: no refresh yet
+    _, done = q_grpo_dt.policy_updates(model, ref, opt, kopt, buf, 1, 4, 0.2, 1e-3, -2.0, 0.5, 3,
+                                       np.random.default_rng(1), "cpu", "iteration 2", done)  # fmt: skip
+    assert done == 3
+    for p, r in zip(model.parameters(), ref.parameters()):  # the 3rd update of the run refreshed pi_ref
+        assert torch.equal(p, r)
+    assert q_grpo_dt.policy_updates(
+        model, ref, opt, kopt, None, 8, 4, 0.2, 1e-3, -2.0, 0.5, 3, np.random.default_rng(2), "cpu", "iteration 3", 3
+    ) == ({}, 3)  # empty buffer
+
+
+def test_critic_updates_move_both_targets_and_name_the_step_of_a_nan():
+    """After each TD3 step the critic's and the policy's Polyak copies follow; tau 1 copies them exactly."""
+    rng = np.random.default_rng(0)
+    trajs = [offline_traj(rng.normal(size=(4, 3)), rng.uniform(-1, 1, (4, 2)), rng.normal(size=4), True, [0.0] * 3)
+             for _ in range(3)]  # fmt: skip
+    replay = q_grpo_dt.offline_records(trajs, np.zeros(3, np.float32), np.ones(3, np.float32), 1e-3, "hopper")
+    model, _, _, _ = make_policy()
+    policy_target = copy.deepcopy(model).requires_grad_(False)
+    with torch.no_grad():
+        policy_target.action_head.bias.add_(1.0)
+    critic = q_grpo_dt.TwinCritic(3, 2, 16, layer_norm=False)
+    critic_target = copy.deepcopy(critic).requires_grad_(False)
+    opt = torch.optim.AdamW(critic.parameters(), lr=1e-2)
+    stats = q_grpo_dt.critic_updates(critic, critic_target, opt, policy_target, model, replay, 3, 5, 2, 0.99, 0.2,
+                                     0.5, 1.0, rng, "cpu", "iteration 1", 0)  # fmt: skip
+    assert stats["critic/replay_transitions"] == 12 and np.isfinite(stats["critic/q1_loss"])
+    for a, b in [*zip(critic_target.parameters(), critic.parameters()), *zip(policy_target.parameters(),
+                                                                              model.parameters())]:  # fmt: skip
+        assert torch.equal(a, b)
+    for record in replay:  # every batch holds a NaN reward: the first step stops, and says which it was
+        record["rewards"][:] = np.nan
+    with pytest.raises(NonFiniteError, match="iteration 2, critic step 4"):
+        q_grpo_dt.critic_updates(critic, critic_target, opt, policy_target, model, replay, 2, 64, 2, 0.99, 0.2, 0.5,
+                                 0.005, rng, "cpu", "iteration 2", 3)  # fmt: skip
+
+
+def test_probe_groups_scores_offline_points_with_the_critic():
+    """Row 0: the Delta_r filter on groups the critic scores at offline windows (Q1 = sum of the action here)."""
+
+    class FakeCritic(nn.Module):
+        def forward(self, s, a):
+            return a.sum(-1), a.sum(-1) + 1.0
+
+    trajs = [offline_traj([[0.1, 0.2, 0.3]] * 5, [[0.0, 0.0]] * 5, [1.0] * 5, True, [0.0] * 3)]
+    flat = q_grpo_dt.flatten_records(q_grpo_dt.offline_records(trajs, np.zeros(3, np.float32),
+                                                               np.ones(3, np.float32), 1e-3, "hopper"))  # fmt: skip
+    model, _, _, _ = make_policy()
+    torch.manual_seed(0)
+    wide = q_grpo_dt.probe_groups(model, FakeCritic(), flat, 6, 2, 4, "min", 0.0, np.random.default_rng(0), "cpu")
+    assert wide["sub/kept_fraction"] == 1.0 and wide["sub/q_group_std"] > 0  # sampled actions differ
+    torch.manual_seed(0)
+    none = q_grpo_dt.probe_groups(model, FakeCritic(), flat, 6, 2, 4, "min", 1e9, np.random.default_rng(0), "cpu")
+    assert none["sub/kept_fraction"] == 0.0 and none["sub/q_mean"] == wide["sub/q_mean"]
 
 
 # ---- end to end: runs, only full trajectories touch the env, resumes with the same numbers -----------------
