@@ -45,6 +45,7 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
+from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
 from common.model import (
     ContextWindow,
     build_optimizer,
@@ -199,6 +200,14 @@ class Args:
     """bf16 autocast for rollout forwards (the stored old log-probs always come from the update's fp32 forward)"""
     capture_video: bool = False
     """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
+    protocol_context: Optional[int] = None
+    """context C of a second mean-action evaluation on the same episodes, the study's common protocol (with
+    --protocol-rtg; at most the model's K): eval/protocol_*; default off"""
+    protocol_rtg: Optional[float] = None
+    """target return G of that evaluation, raw reward units (with --protocol-context)"""
+    eval_stochastic: bool = False
+    """also score the policy as its rollouts act (sampled at c_online, g_online, from a generator of its own, so
+    training draws the same numbers): eval/stochastic_score, eval/stochastic_entropy"""
 
     # filled at runtime
     rtg_scale: float = 0.0
@@ -239,6 +248,8 @@ def validate_args(args: Args) -> None:
         unit_half_open=("gamma",),
         unit_closed=("gae_lambda",),
     )  # fmt: skip
+    if (problem := check_protocol(args.protocol_context, args.protocol_rtg, None)) is not None:
+        raise UserError(problem)  # the pairing now; the bound by the model's K once it is loaded
     if args.pretrained_path is not None:
         check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
 
@@ -247,7 +258,7 @@ def validate_args(args: Args) -> None:
 
 
 class ValueNetwork(nn.Module):
-    """V(s) on normalised states: 2 hidden layers, SiLU (paper's common table), optional LayerNorm.
+    """Algorithm 2's input V_phi: V(s) on normalised states, 2 hidden layers, SiLU (paper's common table).
 
     The LayerNorm is parameter-free and sits after each hidden Linear, as in ODT+TD3's critic
     (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers), whose practice the paper follows on Adroit and AntMaze.
@@ -334,7 +345,7 @@ def rollout_trajectories(model, env_id, n, seed, g_online, context, state_mean, 
 
 @torch.no_grad()
 def store_old_log_probs(model, trajs: list[dict], device) -> None:
-    """log pi_old(a_t | context_t) [T] of each trajectory, by the update's own function on the stored inputs.
+    """Line 2: log pi_old(a_t | context_t) [T] of each trajectory, by the update's own function on the stored inputs.
 
     The update recomputes ``step_log_probs`` on the stored windows and actions, so pi_old is that same
     function of the same inputs and every token ratio is 1 before an update. The rollout's sample
@@ -410,7 +421,7 @@ def sample_sub_trajectories(replay: list[dict], n_batch: int, length: int, rng: 
 
 
 def gather_batch(replay: list[dict], picks: list, length: int, device) -> dict:
-    """Stack the picked sub-trajectories into padded tensors [B, L, ...] with a step mask [B, L]."""
+    """Line 5: the picked sub-trajectories as the batch B_sub, padded tensors [B, L, ...] with a step mask [B, L]."""
     B = len(picks)
     first = replay[picks[0][0]]
     fields = {k: np.zeros((B, length, *v.shape[1:]), dtype=v.dtype) for k, v in first["windows"].items()}
@@ -441,7 +452,7 @@ def normalize_advantages(adv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def step_log_probs(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """log pi(a_t | context_t) [B, L] on the stored windows the policy acted with, and (mu, log_std)."""
+    """Eq. (ppo_policy)'s log pi_theta(a | s, g) [B, L] on the stored windows the policy acted with; (mu, log_std)."""
     B, L = batch["step_mask"].shape
     windows = {k[2:]: v.flatten(0, 1) for k, v in batch.items() if k.startswith("w_")}  # [B*L, c, ...]
     mu, log_std = policy_on_windows(model, windows)
@@ -567,7 +578,7 @@ def replay_statistics(replay: list[dict], new_trajs: list[dict]) -> dict:
 
 def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
              bf16) -> np.ndarray:  # fmt: skip
-    """n_episodes in parallel with the mean action at target_return; returns their raw returns."""
+    """After each iteration's updates (paper section 4): n_episodes with the mean action; returns their raw returns."""
     trajs, _ = rollout_trajectories(model, env_id, n_episodes, seed, target_return, context, state_mean, state_std,
                                     rtg_scale, device, deterministic=True, bf16=bf16)  # fmt: skip
     return np.array([t["return"] for t in trajs])
@@ -586,7 +597,7 @@ if __name__ == "__main__":
     try:
         args = resolve(args)
         validate_args(args)
-        prepare_run_dir(args, runtime=("rtg_scale",))  # refuses to lose a run; checks a resume's flags
+        prepare_run_dir(args, may_change=PROTOCOL_FLAGS, runtime=("rtg_scale",))  # refuses to lose a run
         spec = get_spec(args.env_id)
         if args.download:
             download_d4rl(args.env_id)  # before the pretraining's cache key, which names the data the pretraining finds
@@ -607,6 +618,8 @@ if __name__ == "__main__":
     model, pre = load_checkpoint(ckpt_file, device)
     if pre["dataset"] != args.env_id:
         sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
+    if (problem := check_protocol(args.protocol_context, args.protocol_rtg, model.cfg.max_length)) is not None:
+        sys.exit(f"error: {problem}")
     if model.cfg.backbone != "dt":  # its RTG conditioning assumes the DT; grpo_dt.py finetunes a Reinformer
         sys.exit(f"error: {ckpt_file} holds a {model.cfg.backbone} model; PPO-DT finetunes DTs only (see grpo_dt.py)")
     state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
@@ -625,6 +638,15 @@ if __name__ == "__main__":
     mean_t = torch.as_tensor(state_mean, device=device)
     std_t = torch.as_tensor(state_std, device=device)
 
+    def protocol(iteration: int) -> dict:
+        """The study's protocol evaluations (common/evaluation.py) on the native one's episodes; {} when off."""
+        stochastic = (args.c_online, args.g_online) if args.eval_stochastic else None
+        return protocol_evaluations(
+            model, args.env_id, spec.normalized_score, args.eval_episodes, args.seed + EVAL_SEED_OFFSET, iteration,
+            state_mean, state_std, args.rtg_scale, device, args.protocol_context, args.protocol_rtg, stochastic,
+            bf16=args.bf16,
+        )  # fmt: skip
+
     def value_fn(obs: np.ndarray) -> np.ndarray:
         """V on raw observations [N, obs_dim], normalised with the dataset's fixed statistics."""
         s = (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean_t) / std_t
@@ -639,16 +661,14 @@ if __name__ == "__main__":
 
     # TRY NOT TO MODIFY: resume (replay, value net, optimizers, RNG and counters included)
     start_iter, ck = run.start(rng, device)
+    saved = {"model_state": model, "ref_model_state": ref_model, "value_state": value_net, "optimizer": optimizer,
+             "kappa_optimizer": kappa_optimizer, "value_optimizer": value_optimizer}  # fmt: skip
     if ck is not None:
-        model.load_state_dict(ck["model_state"])
-        ref_model.load_state_dict(ck["ref_model_state"])
-        value_net.load_state_dict(ck["value_state"])
-        optimizer.load_state_dict(ck["optimizer"])
-        kappa_optimizer.load_state_dict(ck["kappa_optimizer"])
-        value_optimizer.load_state_dict(ck["value_optimizer"])
-        apply_learning_rate(optimizer, args.learning_rate)  # this run's rates, not the saved ones
-        apply_learning_rate(kappa_optimizer, args.kappa_lr)
-        apply_learning_rate(value_optimizer, args.value_learning_rate)
+        for key, part in saved.items():
+            part.load_state_dict(ck[key])
+        for opt, lr in ((optimizer, args.learning_rate), (kappa_optimizer, args.kappa_lr),
+                        (value_optimizer, args.value_learning_rate)):  # fmt: skip
+            apply_learning_rate(opt, lr)  # this run's rates, not the saved ones
         replay = ck["replay"]
         env_steps, n_policy_updates = ck["env_steps"], ck["n_policy_updates"]
 
@@ -658,7 +678,8 @@ if __name__ == "__main__":
         check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
         score = float(spec.normalized_score(returns).mean())
         print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
-        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
+        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean()),
+                 **protocol(0)})  # fmt: skip
 
     nan = float("nan")
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -699,13 +720,14 @@ if __name__ == "__main__":
         check_finite(f"iteration {iteration}", eval_return=returns)
         times["eval"] = time.time() - t0
         score = spec.normalized_score(returns)
+        extra = protocol(iteration)  # after the native evaluation, from RNG streams of its own
 
         # TRY NOT TO MODIFY: logging and checkpoints
         row = {"iteration": iteration, "env_steps": env_steps, "eval/normalized_score": float(score.mean()),
                "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
                "rollout/return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/length": float(np.mean([t["length"] for t in new_trajs])),
-               **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
+               **stats, **extra, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
         run.log(row)
         print(
             f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
@@ -721,10 +743,8 @@ if __name__ == "__main__":
                 iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
                 eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
                 dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, env_steps=env_steps,
-                n_policy_updates=n_policy_updates, ref_model_state=ref_model.state_dict(),
-                value_state=value_net.state_dict(), optimizer=optimizer.state_dict(),
-                kappa_optimizer=kappa_optimizer.state_dict(), value_optimizer=value_optimizer.state_dict(),
-                replay=replay,
+                n_policy_updates=n_policy_updates, replay=replay,
+                **{key: part.state_dict() for key, part in saved.items() if key != "model_state"},
             )  # fmt: skip
     print(f"checkpoint: {run.checkpoint}")
     if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch_optimizer
-from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, run_script, saturated_model, script_env
+from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, one_line_error, run_script, saturated_model, script_env
 
 import ppo_dt
 from common.model import DecisionTransformer, DTConfig
@@ -462,3 +462,81 @@ def test_rollout_windows_carry_timesteps_0_to_t_minus_1():
         for t in range(tr["length"]):
             valid = w["mask"][t]
             np.testing.assert_array_equal(w["timesteps"][t][valid], np.arange(t - valid.sum() + 1, t + 1))
+
+
+# ---- the study's protocol: --protocol-context / --protocol-rtg and --eval-stochastic ---------------------
+
+
+def same(a, b) -> bool:
+    """Bitwise equality of checkpoint contents: tensors, arrays, and dicts / lists / scalars of them."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if torch.is_tensor(a):
+        return torch.is_tensor(b) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    return a == b
+
+
+def test_protocol_flags_change_no_training_value_and_score_the_native_protocol_as_the_native_evaluation(
+    tiny_checkpoint, tmp_path
+):
+    """C and G set to the native c_online (TINY's 2) and g_online (the hopper preset's 7200)."""
+    base = ["--pretrained-path", tiny_checkpoint, "--iterations", "2"]
+    plain, _ = run_ppo(base, tmp_path / "plain")
+    flagged, _ = run_ppo([*base, "--protocol-context", "2", "--protocol-rtg", "7200", "--eval-stochastic"],
+                         tmp_path / "flagged")  # fmt: skip
+    assert [r["iteration"] for r in flagged] == [0, 1, 2]
+    for a, b in zip(plain, flagged):
+        shared = [k for k in a if not k.startswith("time/")]
+        assert {k: a[k] for k in shared} == {k: b[k] for k in shared}  # bitwise: float equality
+        new = set(b) - set(a)
+        assert new == {"eval/protocol_score", "eval/protocol_score_std", "eval/protocol_return",
+                       "eval/protocol_length", "time/protocol_eval", "eval/stochastic_score",
+                       "eval/stochastic_score_std", "eval/stochastic_entropy", "time/stochastic_eval"}  # fmt: skip
+        # the same episodes at the same context and target; the returns are summed in another order (~1e-15)
+        assert b["eval/protocol_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-12, abs=1e-12)
+        assert b["eval/protocol_return"] == pytest.approx(b["eval/return"], rel=1e-12, abs=1e-12)
+        assert b["eval/protocol_length"] >= 1 and math.isfinite(b["eval/stochastic_score"])
+        assert -3.0 < b["eval/stochastic_entropy"] < 10.0  # -log pi of the sampled actions, 3 dims
+    ck_plain, ck_flagged = (
+        torch.load(tmp_path / d / "checkpoint.pt", weights_only=False) for d in ("plain", "flagged")
+    )
+    for key in ("model_state", "ref_model_state", "value_state", "optimizer", "kappa_optimizer", "value_optimizer",
+                "numpy_rng", "torch_rng", "replay", "env_steps", "n_policy_updates"):  # fmt: skip
+        assert same(ck_plain[key], ck_flagged[key]), key
+
+
+def test_one_protocol_evaluation_leaves_every_training_rng_and_the_models_mode_as_they_were():
+    import random
+
+    from common.envs import get_spec
+    from common.evaluation import protocol_evaluations
+
+    model = tiny_model(context=2).train()
+    torch.manual_seed(5)
+    np.random.seed(5)
+    random.seed(5)
+    before = (torch.get_rng_state(), np.random.get_state()[1].copy(), random.getstate())
+    mean, std = np.zeros(11, np.float32), np.ones(11, np.float32)
+    out = protocol_evaluations(model, "hopper-random-v2", get_spec("hopper-random-v2").normalized_score, 2, 10_001, 3,
+                               mean, std, 1e-3, "cpu", 1, 3600.0, (2, 7200.0))  # fmt: skip
+    assert torch.equal(torch.get_rng_state(), before[0]) and np.array_equal(np.random.get_state()[1], before[1])
+    assert random.getstate() == before[2] and model.training and all(m.training for m in model.modules())
+    assert {"eval/protocol_score", "eval/stochastic_score", "eval/stochastic_entropy"} <= set(out)
+    again = protocol_evaluations(model, "hopper-random-v2", get_spec("hopper-random-v2").normalized_score, 2, 10_001,
+                                 3, mean, std, 1e-3, "cpu", 1, 3600.0, (2, 7200.0))  # fmt: skip
+    assert {k: v for k, v in out.items() if k[:5] != "time/"} == {k: v for k, v in again.items() if k[:5] != "time/"}
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [(["--protocol-context", "6", "--protocol-rtg", "3600"], "more than the model's context K = 5"),
+     (["--protocol-context", "2"], "go together")],
+)  # fmt: skip
+def test_protocol_flags_a_model_cannot_take_give_one_line(tiny_checkpoint, tmp_path, flags, message):
+    out = run_script("ppo_dt.py", [*SMALL, "--pretrained-path", tiny_checkpoint, "--run-dir", str(tmp_path / "r"),
+                                   "--iterations", "1", *flags], script_env(tmp_path / "cache"))  # fmt: skip
+    assert message in one_line_error(out) and not (tmp_path / "r" / "metrics.jsonl").exists()
