@@ -1,22 +1,18 @@
 """GRPO-DT: online finetuning of a Decision Transformer with GRPO on reset sub-trajectories.
 
-Follows Algorithm 1 ("Online Finetuning Decision Transformers with GRPO") and section 3.2 of
-"Online Finetuning Decision Transformers with Pure RL Gradients" (Luo & Zhu). Each iteration:
+Algorithm 1 of "Online Finetuning Decision Transformers with Pure RL Gradients" (Luo & Zhu, section 3.2); the
+functions below follow its lines. Each iteration:
 
-  1. roll out N_full full trajectories with the current stochastic policy at g_online into a FIFO
-     replay of 32 trajectories; no hindsight return relabeling (section 3.1);
-  2. sample 16 trajectories with p(tau) proportional to |tau|; in each pick K reset points with
-     probability softmax(mean action variance) (active sampling);
-  3. restore G environments to each reset point (same state, same context, same RTG), roll out
-     L_traj sampled steps then L_eval mean-action steps; the reward is the gamma-discounted sum;
-  4. group-normalise the rewards (Eq. normalization), drop sub-trajectories within Delta_r of the
-     group mean, push the rest into a FIFO of 2048;
-  5. a few policy updates with the sequence-level ratio pi(tau_sub)/pi_old(tau_sub) (Eq.
-     grpo_advantage, no geometric mean), PPO clipping, -beta KL(pi || pi_ref) and an adaptive
-     entropy bonus kappa * H with H >= -dim(A).
+  line 2     roll out N_full full trajectories with the stochastic policy at g_online into a FIFO replay of 32,
+             no hindsight return relabeling (section 3.1);
+  lines 3-5  sample 16 of them with p(tau) ~ |tau|, in each K reset points with p ~ softmax(action variance);
+  line 6     restore G environments to each reset point (same state, context and RTG), roll out L_traj sampled
+             then L_eval mean-action steps; the reward is the gamma-discounted sum;
+  lines 7-8  group-normalised advantages (Eq. normalization), the Delta_r filter, a FIFO of 2048;
+  line 10    updates with the sequence-level ratio (Eq. grpo_advantage), PPO clipping, -beta KL(pi || pi_ref) and
+             an entropy bonus kappa * H whose dual step keeps H >= -dim(A).
 
-The paper's ablations are flags (see Args). Implementation details with where each comes from:
-docs/grpo_dt.md.
+The paper's ablations are flags (see Args); implementation details and their sources: docs/grpo_dt.md.
 
     python grpo_dt.py --env-id hopper-medium-v2                # paper settings, needs the D4RL file
     python grpo_dt.py --env-id hopper-random-v2                # offline: generated data, pretrains first
@@ -102,6 +98,10 @@ PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
 N_FULL = {"mujoco": 1, "adroit": 5, "antmaze": 1}
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
+# Reset seeds of the full-trajectory ablation's group starts: seed * ROLLOUT_SEED_STRIDE + this + iteration *
+# n_traj_sample, apart from the full rollouts' seed * ROLLOUT_SEED_STRIDE + iteration * n_full (for iterations * n_full
+# below it) and from the next seed's (the stride is larger than both ranges)
+FULL_TRAJECTORY_SEED_OFFSET = 500_000
 # Bound on |log w| before exp: a sequence log-ratio sums L_traj x dim(A) terms and exp overflows float32 above
 # 88.7 nats. Beyond +-20 only A < 0 with w > e^20 changes (A > 0 there is clipped already, w < e^-20 has a gradient
 # below 2e-9 |A|): a constant -e^20 |A| with no gradient, as dual-clip PPO (Ye et al. 2020) treats such terms.
@@ -262,6 +262,10 @@ def validate_args(args: Args) -> None:
     if args.num_workers > n_sub:
         raise UserError(f"--num-workers {args.num_workers} is more than the {n_sub} environments it splits "
                         "(--n-traj-sample x --n-reset-points x --group-size)")  # fmt: skip
+    if args.backbone == "reinformer" and args.hindsight_relabel:
+        raise UserError("--hindsight-relabel cannot be used with --backbone reinformer (it predicts its RTG)")
+    if args.reinformer_return_grad and args.backbone != "reinformer":
+        raise UserError("--reinformer-return-grad needs --backbone reinformer")
     if args.pretrained_path is not None:
         check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
 
@@ -448,6 +452,52 @@ def hindsight_relabel(window_rtg: torch.Tensor, final_rtg: np.ndarray, rtg_scale
     return window_rtg - shift.view(-1, *([1] * (window_rtg.dim() - 1)))
 
 
+def sub_trajectory_groups(model, envs, replay, rng, args, state_mean, state_std, device):
+    """Algorithm 1 lines 3-6: reset points from the replay, G sub-trajectories from each, as buffer entries.
+
+    Ablations: ``inconsistent_states`` gives every member its own reset point; ``hindsight_relabel`` (Fig.
+    hindsight-relabel) makes every RTG token the achieved return-to-go, so pi_old(a | s, g_actual) is stored:
+    the mismatch of section 3.1. Returns (group rewards [n_groups, G], entries [n, L_traj, ...], env steps,
+    entries per member: 1).
+    """
+    k_points = args.n_reset_points * (args.group_size if args.inconsistent_states else 1)
+    points = choose_reset_points(model, replay, args.n_traj_sample, k_points, rng, args.reset_sampling, device)
+    if args.inconsistent_states:
+        rng.shuffle(points)  # groups of G members from different reset points
+    rec, steps = generate_groups(model, envs, points, replay, args, state_mean, state_std, device)
+    entries = records_to_entries(rec, device, length=args.l_traj)
+    if args.hindsight_relabel:
+        entries["w_rtg"] = hindsight_relabel(entries["w_rtg"], rec["final_rtg"], args.rtg_scale)
+    return rec["discounted"].reshape(-1, args.group_size), entries, steps, 1
+
+
+def full_trajectory_groups(model, args, iteration, state_mean, state_std, device):
+    """Ablation (Fig. ablation a) in place of lines 3-6: groups of G whole episodes from one initial state.
+
+    The episode's return is every step's reward; each episode is cut into L_traj chunks that share its advantage,
+    so only the credit assignment differs from GRPO-DT. The n_traj_sample initial states come from reset seeds
+    apart from the full rollouts' (FULL_TRAJECTORY_SEED_OFFSET). Returns (group rewards [n_traj_sample, G],
+    entries [n * n_chunks, L_traj, ...], env steps, entries per member: n_chunks, member i's rows i * n_chunks...).
+    """
+    probe = BatchEnv(args.env_id, args.n_traj_sample)
+    probe.reset(args.seed * ROLLOUT_SEED_STRIDE + FULL_TRAJECTORY_SEED_OFFSET + iteration * args.n_traj_sample)
+    starts = [snap for snap in probe.snapshots() for _ in range(args.group_size)]
+    probe.close()
+    n = len(starts)
+    envs = BatchEnv(args.env_id, n)
+    obs = envs.restore(np.arange(n), starts)
+    window = ContextWindow(n, args.c_online, envs.obs_dim, envs.act_dim, device)
+    rtg = np.full(n, float(args.g_online))
+    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * args.rtg_scale)
+    rec = rollout(model, envs, window, obs, rtg, 0, 10**9, 1.0, state_mean, state_std, args.rtg_scale, args.bf16,
+                  until_done=True)  # fmt: skip
+    envs.close()
+    n_chunks = -(-len(rec["windows"]) // args.l_traj)  # ceil(T / L_traj)
+    whole = records_to_entries(rec, device, length=n_chunks * args.l_traj)  # padded to whole chunks
+    chunks = {k: v.reshape(v.shape[0] * n_chunks, args.l_traj, *v.shape[2:]) for k, v in whole.items()}
+    return rec["return"].reshape(-1, args.group_size), chunks, rec["env_steps"], n_chunks
+
+
 # ---- Algorithm 1 line 7: group-normalised advantages (Eq. normalization) and the Delta_r filter
 def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (normalization): A = (r - group mean) / group std, per group; and the Delta_r filter.
@@ -491,6 +541,31 @@ def append_fifo(buffer: Optional[dict], new: dict, capacity: int) -> dict:
     if buffer is None:
         return {k: v[-capacity:] for k, v in new.items()}
     return {k: torch.cat([buffer[k], new[k]])[-capacity:] for k in buffer}
+
+
+def update_sub_buffer(model, sub_buffer, entries, group_rewards, rows_per_member, iteration, args):
+    """Algorithm 1 lines 7-8: pi_old, advantages and the Delta_r filter, then the kept entries into the FIFO.
+
+    ``rows_per_member`` entries belong to each group member (all share its advantage); entries without a valid
+    step are dropped too. Returns (the buffer, the iteration's sub/* statistics).
+    """
+    device = entries["step_mask"].device
+    logp_mismatch = store_old_log_probs(model, entries)  # pi_old by the update's own function
+    entries["born"] = torch.full((entries["step_mask"].shape[0],), iteration, dtype=torch.long, device=device)
+    adv, keep = group_advantages(group_rewards, args.delta_r)  # [n_groups, G]
+    adv_rows, keep_rows = np.repeat(adv.reshape(-1), rows_per_member), np.repeat(keep.reshape(-1), rows_per_member)
+    has_step = entries["step_mask"].any(1).cpu().numpy()
+    keep_idx = torch.as_tensor(np.flatnonzero(keep_rows & has_step), device=device)
+    entries["advantage"] = torch.as_tensor(adv_rows, dtype=torch.float32, device=device)
+    if len(keep_idx):
+        sub_buffer = append_fifo(sub_buffer, {k: v[keep_idx] for k, v in entries.items()}, args.sub_buffer_size)
+    return sub_buffer, {
+        "sub/reward_mean": float(group_rewards.mean()), "sub/reward_group_std": float(group_rewards.std(1).mean()),
+        "sub/kept_fraction": float(keep.mean()), "sub/filtered_fraction": 1.0 - float(keep.mean()),
+        "sub/advantage_abs_mean": float(np.abs(adv[keep]).mean()) if keep.any() else 0.0,
+        "sub/buffer_size": 0 if sub_buffer is None else int(sub_buffer["advantage"].shape[0]),
+        "diag/rollout_logp_mismatch": logp_mismatch,
+    }  # fmt: skip
 
 
 # ---- Algorithm 1 line 10: policy updates with the sequence-level ratio (Eq. grpo_advantage), KL and kappa
@@ -633,6 +708,34 @@ def grpo_update_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
     return {k: float(v.detach()) for k, v in stats.items()}
 
 
+def policy_updates(model, ref_model, optimizer, kappa_optimizer, sub_buffer, rng, args, target_entropy, iteration,
+                   n_done: int) -> tuple[dict, int]:  # fmt: skip
+    """Algorithm 1 line 10: n_updates steps, each on n_batch entries drawn uniformly without replacement.
+
+    pi_ref becomes the policy every ref_update_every updates (paper section 2), counted over the run (``n_done``
+    so far). Returns (the iteration's means as train/*, diag/first_* of its first step, the updates done).
+    """
+    model.train()  # dropout is 0, so train() and eval() compute the same function
+    upd: dict[str, list] = {}
+    stats = {}
+    for update in range(args.n_updates if sub_buffer is not None else 0):
+        size = sub_buffer["advantage"].shape[0]
+        idx = torch.as_tensor(rng.choice(size, size=min(args.n_batch, size), replace=False),
+                              device=sub_buffer["advantage"].device)  # fmt: skip
+        batch = {k: v[idx] for k, v in sub_buffer.items()}
+        out = grpo_update_step(model, ref_model, optimizer, kappa_optimizer, batch, args, target_entropy, iteration,
+                               where=f"iteration {iteration}, update {n_done + 1}")  # fmt: skip
+        n_done += 1
+        if n_done % args.ref_update_every == 0:
+            ref_model.load_state_dict(model.state_dict())
+        for key, val in out.items():
+            upd.setdefault(key, []).append(val)
+        if update == 0:  # the first step sees the buffer as the rollouts left it
+            stats.update({f"diag/first_{k}": out[k] for k in ("log_ratio_seq_abs_max", "clip_frac") if k in out})
+    stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items()})
+    return stats, n_done
+
+
 def divergence_bounds(stats: dict, target_entropy: float) -> dict:
     """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: no update ran)."""
     act_dim = -target_entropy
@@ -655,6 +758,24 @@ def evaluate(model, env_id, n_episodes, target_return, context, state_mean, stat
     return rec["return"], rec["env_steps"]
 
 
+def evaluate_policy(model, args, spec, state_mean, state_std, device, where: str) -> dict:
+    """The logged evaluation: ``evaluate`` at (g_online, c_online) from seeds seed + EVAL_SEED_OFFSET, ..."""
+    returns, steps = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
+                              state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
+    check_finite(where, eval_return=returns)  # nothing non-finite is logged
+    score = spec.normalized_score(returns)
+    return {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
+            "eval/return": float(returns.mean()), "eval/length": steps / args.eval_episodes}  # fmt: skip
+
+
+def capture_video(model, args, name, state_mean, state_std, device) -> None:
+    """--capture-video: the first evaluation episode, rendered offscreen, as run_dir/videos/<name>.gif."""
+    video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", f"{name}.gif"), args.g_online,
+                           args.c_online, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
+                           device)  # fmt: skip
+    print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     try:
@@ -662,10 +783,6 @@ if __name__ == "__main__":
         validate_args(args)
         prepare_run_dir(args, runtime=("rtg_scale",))  # refuses to lose a run; checks a resume's flags
         spec = get_spec(args.env_id)
-        if args.backbone == "reinformer" and args.hindsight_relabel:
-            raise DatasetError("--hindsight-relabel cannot be used with --backbone reinformer (it predicts its RTG)")
-        if args.reinformer_return_grad and args.backbone != "reinformer":
-            raise DatasetError("--reinformer-return-grad needs --backbone reinformer")
         flags = args.pretrain_flags + (f" --backbone {args.backbone}" if args.backbone != "dt" else "")
         if args.download:
             download_d4rl(args.env_id)  # before the pretraining's cache key, which names the data the pretraining finds
@@ -718,30 +835,21 @@ if __name__ == "__main__":
         replay, sub_buffer = ck["replay"], ck["sub_buffer"]
         env_steps, n_policy_updates = ck["env_steps"], ck["n_policy_updates"]
 
-    def capture(name: str) -> None:  # --capture-video: the first evaluation episode, rendered offscreen
-        video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", f"{name}.gif"), args.g_online,
-                               args.c_online, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
-                               device)  # fmt: skip
-        print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
-
-    best_score = -float("inf")  # of the finetuned policy (iteration >= 1), for videos/best.gif
+    # the finetuned policy's best score (iteration >= 1) so far, for videos/best.gif
+    best_score = max((r["eval/normalized_score"] for r in run.rows() if r["iteration"] > 0), default=-float("inf"))
     if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
-        returns, _ = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
-                              state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
-        check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
-        score = float(spec.normalized_score(returns).mean())
-        print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
-        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean())})
+        row = evaluate_policy(model, args, spec, state_mean, state_std, device, "iteration 0")
+        print(
+            f"pretrained policy: normalized score {row['eval/normalized_score']:.2f}, return {row['eval/return']:.1f}"
+        )
+        run.log({"iteration": 0, "env_steps": 0, **row})
         if args.capture_video:
-            capture("pretrained")
-    else:  # a resumed run keeps its best so far
-        scores = [r["eval/normalized_score"] for r in run.rows() if r["iteration"] > 0]
-        best_score = max(scores, default=best_score)
+            capture_video(model, args, "pretrained", state_mean, state_std, device)
 
-    n_sub = args.n_traj_sample * args.n_reset_points * args.group_size
-    sub_envs = BatchEnv(args.env_id, n_sub, num_workers=args.num_workers)
+    sub_envs = BatchEnv(args.env_id, args.n_traj_sample * args.n_reset_points * args.group_size,
+                        num_workers=args.num_workers)  # fmt: skip
     for iteration in range(start_iter + 1, args.iterations + 1):
-        times, stats = {}, {}
+        times = {}
 
         # ALGO LOGIC: Algorithm 1 line 2, full trajectories into the FIFO replay (no relabeling)
         t0 = time.time()
@@ -755,107 +863,42 @@ if __name__ == "__main__":
         env_steps += steps
         times["full_rollouts"] = time.time() - t0
 
-        # ALGO LOGIC: lines 3-8, reset points, groups of sub-trajectories, advantages, sub-buffer
+        # ALGO LOGIC: lines 3-6, groups of sub-trajectories from reset points (or the full-trajectory ablation)
         t0 = time.time()
         if args.full_trajectory:
-            # Ablation (Fig. ablation a): groups of G whole episodes from one initial state; the
-            # episode's return is every step's reward. The episodes are cut into L_traj chunks that
-            # share the advantage, so only the credit assignment differs from GRPO-DT.
-            probe = BatchEnv(args.env_id, args.n_traj_sample)
-            probe.reset(args.seed * ROLLOUT_SEED_STRIDE + 500_000 + iteration * args.n_traj_sample)
-            starts = [snap for snap in probe.snapshots() for _ in range(args.group_size)]
-            probe.close()
-            envs = BatchEnv(args.env_id, len(starts))
-            obs = envs.restore(np.arange(len(starts)), starts)
-            window = ContextWindow(len(starts), args.c_online, envs.obs_dim, envs.act_dim, device)
-            rtg = np.full(len(starts), float(args.g_online))
-            window.start(np.arange(len(starts)), (obs - state_mean) / state_std, rtg * args.rtg_scale)
-            rec = rollout(model, envs, window, obs, rtg, 0, 10**9, 1.0, state_mean, state_std, args.rtg_scale,
-                          args.bf16, until_done=True)  # fmt: skip
-            envs.close()
-            group_rewards = rec["return"].reshape(-1, args.group_size)
-            n_chunks = -(-len(rec["windows"]) // args.l_traj)  # ceil(T / L_traj)
-            whole = records_to_entries(rec, device, length=n_chunks * args.l_traj)  # padded to whole chunks
-            # [n, n_chunks * L_traj, ...] -> [n * n_chunks, L_traj, ...]
-            chunks = {k: v.reshape(v.shape[0] * n_chunks, args.l_traj, *v.shape[2:]) for k, v in whole.items()}
-            rec_steps = rec["env_steps"]
-            rows_per_member = n_chunks  # env i owns rows i * n_chunks ... (i + 1) * n_chunks - 1
+            groups = full_trajectory_groups(model, args, iteration, state_mean, state_std, device)
         else:
-            k_points = args.n_reset_points * (args.group_size if args.inconsistent_states else 1)
-            points = choose_reset_points(model, replay, args.n_traj_sample, k_points, rng, args.reset_sampling, device)
-            if args.inconsistent_states:
-                rng.shuffle(points)  # groups of G members from different reset points
-            rec, rec_steps = generate_groups(model, sub_envs, points, replay, args, state_mean, state_std, device)
-            group_rewards = rec["discounted"].reshape(-1, args.group_size)
-            chunks = records_to_entries(rec, device, length=args.l_traj)
-            rows_per_member = 1
-            if args.hindsight_relabel:
-                # Ablation (Fig. hindsight-relabel): RTG tokens become the achieved return-to-go.
-                # A token is g_online minus rewards so far, so the achieved RTG at step t is
-                # token_t - token_at_episode_end: subtract the final token from every RTG token.
-                # pi_old(a | s, g_actual) is then stored below: the mismatch section 3.1 describes.
-                chunks["w_rtg"] = hindsight_relabel(chunks["w_rtg"], rec["final_rtg"], args.rtg_scale)
-        logp_mismatch = store_old_log_probs(model, chunks)  # pi_old by the update's own function
-        chunks["born"] = torch.full((chunks["step_mask"].shape[0],), iteration, dtype=torch.long, device=device)
-        env_steps += rec_steps
-        adv, keep = group_advantages(group_rewards, args.delta_r)  # [n_groups, G]
-        adv_rows, keep_rows = np.repeat(adv.reshape(-1), rows_per_member), np.repeat(keep.reshape(-1), rows_per_member)
-        has_step = chunks["step_mask"].any(1).cpu().numpy()
-        keep_idx = torch.as_tensor(np.flatnonzero(keep_rows & has_step), device=device)
-        chunks["advantage"] = torch.as_tensor(adv_rows, dtype=torch.float32, device=device)
-        new_entries = {k: v[keep_idx] for k, v in chunks.items()}
-        if len(keep_idx):
-            sub_buffer = append_fifo(sub_buffer, new_entries, args.sub_buffer_size)
+            groups = sub_trajectory_groups(model, sub_envs, replay, rng, args, state_mean, state_std, device)
+        group_rewards, entries, steps, per_member = groups
+        env_steps += steps
+        # ALGO LOGIC: lines 7-8, advantages, the Delta_r filter, the sub-trajectory FIFO
+        sub_buffer, stats = update_sub_buffer(model, sub_buffer, entries, group_rewards, per_member, iteration, args)
+        stats["sub/env_steps"] = int(steps)
         times["sub_trajectories"] = time.time() - t0
-        stats.update({
-            "sub/reward_mean": float(group_rewards.mean()), "sub/reward_group_std": float(group_rewards.std(1).mean()),
-            "sub/kept_fraction": float(keep.mean()), "sub/filtered_fraction": 1.0 - float(keep.mean()),
-            "sub/advantage_abs_mean": float(np.abs(adv[keep]).mean()) if keep.any() else 0.0,
-            "sub/buffer_size": 0 if sub_buffer is None else int(sub_buffer["advantage"].shape[0]),
-            "sub/env_steps": int(rec_steps), "diag/rollout_logp_mismatch": logp_mismatch,
-        })  # fmt: skip
 
         # ALGO LOGIC: line 10, policy updates with the sequence-level ratio (Eq. grpo_advantage)
         t0 = time.time()
-        model.train()  # dropout is 0, so train() and eval() compute the same function
-        upd: dict[str, list] = {}
-        for update in range(args.n_updates if sub_buffer is not None else 0):
-            size = sub_buffer["advantage"].shape[0]
-            idx = torch.as_tensor(rng.choice(size, size=min(args.n_batch, size), replace=False), device=device)
-            batch = {k: v[idx] for k, v in sub_buffer.items()}
-            out = grpo_update_step(model, ref_model, optimizer, kappa_optimizer, batch, args, target_entropy, iteration,
-                                   where=f"iteration {iteration}, update {n_policy_updates + 1}")  # fmt: skip
-            n_policy_updates += 1
-            if n_policy_updates % args.ref_update_every == 0:  # slow reference (paper section 2)
-                ref_model.load_state_dict(model.state_dict())
-            for key, val in out.items():
-                upd.setdefault(key, []).append(val)
-            if update == 0:  # the first step sees the buffer as the rollouts left it
-                stats.update({f"diag/first_{k}": out[k] for k in ("log_ratio_seq_abs_max", "clip_frac") if k in out})
-        stats.update({f"train/{k}": float(np.mean(v)) for k, v in upd.items()})
+        upd, n_policy_updates = policy_updates(model, ref_model, optimizer, kappa_optimizer, sub_buffer, rng, args,
+                                               target_entropy, iteration, n_policy_updates)  # fmt: skip
+        stats.update(upd)
         times["updates"] = time.time() - t0
         check_finite(f"iteration {iteration}", policy=model)
         check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # finite garbage
 
         # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
         t0 = time.time()
-        returns, eval_steps = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online,
-                                       state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
-                                       device, args.bf16)  # fmt: skip
-        check_finite(f"iteration {iteration}", eval_return=returns)
+        evaluation = evaluate_policy(model, args, spec, state_mean, state_std, device, f"iteration {iteration}")
         times["eval"] = time.time() - t0
-        score = spec.normalized_score(returns)
 
         # TRY NOT TO MODIFY: logging and checkpoints
-        row = {"iteration": iteration, "env_steps": env_steps, "eval/normalized_score": float(score.mean()),
-               "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
-               "eval/length": eval_steps / args.eval_episodes,
+        score = evaluation["eval/normalized_score"]
+        row = {"iteration": iteration, "env_steps": env_steps, **evaluation,
                "rollout/full_return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
                **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
         run.log(row)
         print(
-            f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
+            f"iter {iteration}/{args.iterations}  score {score:6.2f}  return {evaluation['eval/return']:8.1f}  "
             f"env_steps {env_steps}  kept {stats['sub/kept_fraction']:.2f}  "
             f"ratio {stats.get('train/ratio_mean', float('nan')):.3f}  clip {stats.get('train/clip_frac', 0):.2f}  "
             f"kl {stats.get('train/kl', 0):.4f}  H {stats.get('train/entropy', float('nan')):.2f}  "
@@ -871,11 +914,11 @@ if __name__ == "__main__":
                 optimizer=optimizer.state_dict(), kappa_optimizer=kappa_optimizer.state_dict(), replay=replay,
                 sub_buffer=sub_buffer,
             )  # fmt: skip
-        if args.capture_video and score.mean() > best_score:
-            capture("best")
-        best_score = max(best_score, float(score.mean()))
+        if args.capture_video and score > best_score:
+            capture_video(model, args, "best", state_mean, state_std, device)
+        best_score = max(best_score, score)
     if args.capture_video:
-        capture("final")
+        capture_video(model, args, "final", state_mean, state_std, device)
     sub_envs.close()
     print(f"checkpoint: {run.checkpoint}")
     run.finish()

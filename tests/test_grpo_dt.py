@@ -551,3 +551,36 @@ def test_dual_clip_bounds_only_negative_advantage_terms_whose_ratio_grew():
     assert logw.grad[0].item() == 0.0 and logw.grad[3].item() == pytest.approx(-2.2 / 4)
     plain, _ = grpo_dt.clipped_objective(torch.tensor([5.0]), torch.tensor([-1.0]), 0.2, None)
     assert plain.item() == pytest.approx(-5.0)  # the paper's objective: unbounded below for A < 0
+
+
+# ---- the full-trajectory ablation (Fig. ablation a) the loop calls in place of lines 3-6 -------------------------
+
+
+def test_full_trajectory_groups_are_whole_episodes_from_one_start_cut_into_chunks_sharing_the_advantage():
+    model = tiny_model(11, 3)
+    args = grpo_dt.resolve(grpo_dt.Args(env_id="hopper-random-v2", n_traj_sample=2, group_size=3, l_traj=4,
+                                        c_online=1, g_online=3600.0, delta_r=0.0))  # fmt: skip
+    args.rtg_scale = 1e-3
+    mean, std = np.zeros(11, np.float32), np.ones(11, np.float32)
+    iteration = 2
+    rewards, entries, steps, n_chunks = grpo_dt.full_trajectory_groups(model, args, iteration, mean, std, "cpu")
+    assert rewards.shape == (2, 3)
+    # the group starts: the reset states of the ablation's own seeds, one per group, the same for its G members
+    probe = BatchEnv("hopper-random-v2", 2)
+    starts = probe.reset(args.seed * grpo_dt.ROLLOUT_SEED_STRIDE + grpo_dt.FULL_TRAJECTORY_SEED_OFFSET + 2 * 2)
+    probe.close()
+    first = entries["w_states"].view(6, n_chunks * 4, 1, 11)[:, 0, -1]  # each member's first window, newest state
+    np.testing.assert_array_equal(first.numpy(), np.repeat(starts, 3, axis=0).astype(np.float32))
+    # member i owns rows i * n_chunks ...: its valid steps are its whole episode, its reward the episode's return
+    mask = entries["step_mask"].view(6, n_chunks * 4)
+    lengths = mask.sum(1).numpy()
+    assert steps == lengths.sum() and lengths.max() > 4 and n_chunks == -(-lengths.max() // 4)
+    assert all(mask[i, : lengths[i]].all() and not mask[i, lengths[i] :].any() for i in range(6))
+    assert len(set(rewards.reshape(-1).tolist())) > 1  # sampled actions: the members' episodes differ
+    # lines 7-8: every chunk of a member carries that member's advantage
+    buffer, stats = grpo_dt.update_sub_buffer(model, None, entries, rewards, n_chunks, iteration, args)
+    adv, _ = grpo_dt.group_advantages(rewards, 0.0)
+    has_step = mask.view(6 * n_chunks, 4).any(1).numpy()
+    expected = np.repeat(adv.reshape(-1), n_chunks)[has_step]
+    np.testing.assert_allclose(buffer["advantage"].numpy(), expected.astype(np.float32))
+    assert stats["sub/buffer_size"] == has_step.sum() and (buffer["born"] == iteration).all()
