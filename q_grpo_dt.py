@@ -49,6 +49,7 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import check_dataset_file, download_d4rl, load_trajectories, returns_to_go
 from common.envs import DatasetError, get_spec, transform_reward
+from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
 from common.model import (
     FORWARD_CHUNK,
     ContextWindow,
@@ -249,6 +250,12 @@ class Args:
     """the smoothing noise is clipped to +-noise_clip (TD3)"""
     eval_episodes: int = 10
     """evaluation episodes after each iteration (mean action, g_online)"""
+    protocol_context: Optional[int] = None
+    """also evaluate with the mean action at this context (<= the model's K) and --protocol-rtg: eval/protocol_*"""
+    protocol_rtg: Optional[float] = None
+    """the target return of that evaluation, raw reward units (with --protocol-context)"""
+    eval_stochastic: bool = False
+    """also score the policy as its rollouts act (sampled, c_online, g_online): eval/stochastic_score, _entropy"""
     bf16: bool = False
     """bf16 autocast for rollout forwards"""
     capture_video: bool = False
@@ -293,8 +300,12 @@ def validate_args(args: Args) -> None:
         unit_half_open=("critic_gamma", "tau"),
         group=("group_size",),
     )  # fmt: skip
+    ckpt = None
     if args.pretrained_path is not None:
-        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
+        ckpt = check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
+    # the protocol's flags before any work; the context against the model's K here if the checkpoint is known
+    if problem := check_protocol(args.protocol_context, args.protocol_rtg, ckpt and ckpt["model_config"]["max_length"]):
+        raise UserError(problem)
 
 
 def offline_dataset_path(dataset_path: Optional[str], dataset_source: Optional[str]) -> Optional[str]:
@@ -797,7 +808,7 @@ if __name__ == "__main__":
     try:
         args = resolve(args)
         validate_args(args)
-        prepare_run_dir(args, runtime=("rtg_scale",))  # refuses to lose a run; checks a resume's flags
+        prepare_run_dir(args, may_change=PROTOCOL_FLAGS, runtime=("rtg_scale",))  # refuses to lose a run
         spec = get_spec(args.env_id)
         if args.dataset_path is not None:
             check_dataset_file(args.dataset_path)  # before minutes of pretraining: a directory, a missing file
@@ -826,6 +837,8 @@ if __name__ == "__main__":
         sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
     if model.cfg.backbone != "dt":  # the critic's windows and RTG tokens are the DT's (grpo_dt.py takes a Reinformer)
         sys.exit(f"error: {ckpt_file} holds a {model.cfg.backbone} model; Q-guided GRPO-DT finetunes DTs only")
+    if problem := check_protocol(args.protocol_context, args.protocol_rtg, model.cfg.max_length):
+        sys.exit(f"error: {problem}")  # the model pretrained here: its K is known now
     state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
     state_std = np.asarray(pre["state_std"], dtype=np.float32)
     args.rtg_scale = float(pre["rtg_scale"])
@@ -876,6 +889,14 @@ if __name__ == "__main__":
         check_finite(f"iteration {iteration}", eval_return=returns)  # nothing non-finite is logged
         return returns
 
+    def protocol(iteration: int) -> dict:
+        """The study's evaluations, {} unless asked for: the native episodes' seeds, no training RNG drawn from."""
+        return protocol_evaluations(model, args.env_id, spec.normalized_score, args.eval_episodes,
+                                    args.seed + EVAL_SEED_OFFSET, iteration, state_mean, state_std, args.rtg_scale,
+                                    device, args.protocol_context, args.protocol_rtg,
+                                    (args.c_online, args.g_online) if args.eval_stochastic else None,
+                                    bf16=args.bf16)  # fmt: skip
+
     if start_iter == 0:  # the pretrained policy's score, the critic pretrained on the offline data
         returns = native_evaluation(0)
         score = float(spec.normalized_score(returns).mean())
@@ -894,7 +915,7 @@ if __name__ == "__main__":
         print(f"critic pretrained on the offline data ({args.critic_pretrain_steps} steps, {time.time() - t0:.0f}s): "
               + "  ".join(f"{k} {v:.4f}" for k, v in row0.items()))  # fmt: skip
         run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean()),
-                 **row0})  # fmt: skip
+                 **row0, **protocol(0)})  # fmt: skip
     del offline_flat
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -947,6 +968,7 @@ if __name__ == "__main__":
         t0 = time.time()
         returns = native_evaluation(iteration)
         times["eval"] = time.time() - t0
+        study = protocol(iteration)  # after the native evaluation: it logs the same values with the flags as without
         score = spec.normalized_score(returns)
 
         # TRY NOT TO MODIFY: logging and checkpoints
@@ -954,7 +976,8 @@ if __name__ == "__main__":
                "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
                "rollout/full_return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
-               "rollout/env_steps": int(steps), **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
+               "rollout/env_steps": int(steps), **stats, **{f"time/{k}": v for k, v in times.items()},
+               **study}  # fmt: skip
         run.log(row)
         print(
             f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-from helpers import HOPPER, TINY, metrics_rows, ok, run_script, script_env
+from helpers import HOPPER, TINY, metrics_rows, ok, one_line_error, run_script, script_env
 
 import q_grpo_dt
 from common.checkpoint import NonFiniteError
@@ -479,3 +479,88 @@ def test_the_copied_grpo_table_is_grpo_dts():
     import grpo_dt
 
     assert q_grpo_dt._TABLE == grpo_dt._TABLE  # the same paper table in both scripts (no drift)
+
+
+# ---- the study's protocol flags: extra evaluations that change nothing the run trains or logs -------------------
+
+
+def same_values(a, b, where="") -> None:
+    """Checkpoint contents equal exactly: tensors, arrays, dicts, lists and scalars, recursively."""
+    assert type(a) is type(b), where
+    if isinstance(a, dict):
+        assert list(a) == list(b), where
+        for k in a:
+            same_values(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            same_values(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    else:
+        assert a == b, where
+
+
+def test_protocol_flags_log_the_same_training_values_and_save_the_same_checkpoint(tiny_checkpoint, tmp_path):
+    """With --protocol-context 2 --protocol-rtg 3600 --eval-stochastic every value both runs log (all but time/*) is
+    bitwise the same, and so is the final checkpoint (weights, optimisers, buffers, both RNG states)."""
+    flags = ["--pretrained-path", tiny_checkpoint, "--iterations", "2"]
+    plain, _ = run_q_grpo(flags, tmp_path / "plain")
+    study, _ = run_q_grpo([*flags, "--protocol-context", "2", "--protocol-rtg", "3600", "--eval-stochastic"],
+                          tmp_path / "study")  # fmt: skip
+    new = {"eval/protocol_score", "eval/protocol_score_std", "eval/protocol_return", "eval/protocol_length",
+           "eval/stochastic_score", "eval/stochastic_score_std", "eval/stochastic_entropy"}  # fmt: skip
+    assert [r["iteration"] for r in study] == [0, 1, 2]
+    for a, b in zip(plain, study):
+        assert set(b) - set(a) == new | {"time/protocol_eval", "time/stochastic_eval"}  # iteration 0 too
+        assert {k: v for k, v in a.items() if not k.startswith("time/")} == {k: b[k] for k in a if
+                                                                            not k.startswith("time/")}  # fmt: skip
+        assert all(math.isfinite(b[k]) for k in new) and b["eval/protocol_length"] >= 1
+    ck = [
+        torch.load(tmp_path / d / "checkpoint.pt", map_location="cpu", weights_only=False) for d in ("plain", "study")
+    ]
+    assert ck[0]["args"]["protocol_context"] is None and ck[1]["args"]["protocol_context"] == 2
+    same_values({k: v for k, v in ck[0].items() if k != "args"}, {k: v for k, v in ck[1].items() if k != "args"})
+
+
+def test_protocol_evaluations_at_the_native_context_and_target_give_the_native_score_and_touch_no_rng():
+    """The protocol at (c_online, g_online) scores what the script's own evaluation scores; the sampled evaluation
+    draws only from its own generator: torch's, numpy's and random's global states and the model's mode stay."""
+    import random
+
+    from common.envs import get_spec
+    from common.evaluation import protocol_evaluations
+
+    torch.manual_seed(0)
+    model = DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=3))
+    mean, std, spec = np.zeros(11, np.float32), np.ones(11, np.float32), get_spec("hopper-random-v2")
+    returns, lengths = q_grpo_dt.evaluate(model, spec.name, 3, 3600.0, 2, mean, std, 1e-3, 10_000, "cpu")
+    model.train()
+    rng = np.random.default_rng(5)
+    before = (torch.get_rng_state(), np.random.get_state()[1].copy(), random.getstate(), rng.bit_generator.state)
+    out = protocol_evaluations(model, spec.name, spec.normalized_score, 3, 10_000, 4, mean, std, 1e-3, "cpu", 2,
+                               3600.0, stochastic=(2, 3600.0))  # fmt: skip
+    assert torch.equal(torch.get_rng_state(), before[0]) and np.array_equal(np.random.get_state()[1], before[1])
+    assert random.getstate() == before[2] and rng.bit_generator.state == before[3] and model.training
+    assert out["eval/protocol_score"] == pytest.approx(float(spec.normalized_score(returns).mean()), rel=1e-12)
+    assert out["eval/protocol_return"] == pytest.approx(returns.mean(), rel=1e-12)
+    assert out["eval/protocol_length"] == lengths.mean()
+    # the sampled policy acts otherwise than its mean, and the same iteration draws the same episodes
+    again = protocol_evaluations(model, spec.name, spec.normalized_score, 3, 10_000, 4, mean, std, 1e-3, "cpu",
+                                 stochastic=(2, 3600.0))  # fmt: skip
+    assert again["eval/stochastic_score"] == out["eval/stochastic_score"] != out["eval/protocol_score"]
+    assert math.isfinite(out["eval/stochastic_entropy"])
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [(["--protocol-context", "2"], "go together"), (["--protocol-context", "6", "--protocol-rtg", "3600"], "K = 5"),
+     (["--protocol-context", "0", "--protocol-rtg", "3600"], "at least 1")],
+)  # fmt: skip
+def test_protocol_flags_user_errors(tiny_checkpoint, tmp_path, flags, message):
+    out = run_script("q_grpo_dt.py", [*SMALL, "--pretrained-path", tiny_checkpoint, "--run-dir", str(tmp_path / "r"),
+                                      *flags], script_env(tmp_path / "cache"))  # fmt: skip
+    line = one_line_error(out)
+    assert line.startswith("error: ") and message in line
