@@ -46,6 +46,7 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
+from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
 from common.model import (
     ContextWindow,
     action_variance,
@@ -200,6 +201,13 @@ class Args:
     """gradient-norm clip (paper's common table)"""
     eval_episodes: int = 10
     """evaluation episodes after each iteration (mean action, g_online)"""
+    protocol_context: Optional[int] = None
+    """with --protocol-rtg: a second mean-action evaluation at this context (at most the model's K), on the same
+    episodes, at iteration 0 too: the study's common protocol (eval/protocol_*). Default off"""
+    protocol_rtg: Optional[float] = None
+    """target return of the --protocol-context evaluation, raw reward units"""
+    eval_stochastic: bool = False
+    """also score the policy as its rollouts act (sampled at c_online, g_online): eval/stochastic_score, _entropy"""
     num_workers: int = 0
     """worker processes for the sub-trajectory environments (0: all in this process)"""
     bf16: bool = False
@@ -266,8 +274,13 @@ def validate_args(args: Args) -> None:
         raise UserError("--hindsight-relabel cannot be used with --backbone reinformer (it predicts its RTG)")
     if args.reinformer_return_grad and args.backbone != "reinformer":
         raise UserError("--reinformer-return-grad needs --backbone reinformer")
+    context = None  # the model's K, known here with --pretrained-path (else checked once the pretraining is done)
     if args.pretrained_path is not None:
-        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
+        ckpt = check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
+        context = ckpt["model_config"]["max_length"]
+    problem = check_protocol(args.protocol_context, args.protocol_rtg, context)
+    if problem:
+        raise UserError(problem)
 
 
 # ALGO LOGIC: the pieces of Algorithm 1, in its order, as plain functions
@@ -768,6 +781,15 @@ def evaluate_policy(model, args, spec, state_mean, state_std, device, where: str
             "eval/return": float(returns.mean()), "eval/length": steps / args.eval_episodes}  # fmt: skip
 
 
+def protocol_metrics(model, args, spec, state_mean, state_std, device, iteration: int) -> dict:
+    """The study's protocol (common/evaluation.py), {} without its flags: the mean action at (protocol_context,
+    protocol_rtg) and the sampled policy at (c_online, g_online), on the native evaluation's episode seeds."""
+    stochastic = (args.c_online, args.g_online) if args.eval_stochastic else None
+    return protocol_evaluations(model, args.env_id, spec.normalized_score, args.eval_episodes,
+                                args.seed + EVAL_SEED_OFFSET, iteration, state_mean, state_std, args.rtg_scale, device,
+                                args.protocol_context, args.protocol_rtg, stochastic, bf16=args.bf16)  # fmt: skip
+
+
 def capture_video(model, args, name, state_mean, state_std, device) -> None:
     """--capture-video: the first evaluation episode, rendered offscreen, as run_dir/videos/<name>.gif."""
     video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", f"{name}.gif"), args.g_online,
@@ -781,7 +803,7 @@ if __name__ == "__main__":
     try:
         args = resolve(args)
         validate_args(args)
-        prepare_run_dir(args, runtime=("rtg_scale",))  # refuses to lose a run; checks a resume's flags
+        prepare_run_dir(args, may_change=PROTOCOL_FLAGS, runtime=("rtg_scale",))  # refuses to lose a run
         spec = get_spec(args.env_id)
         flags = args.pretrain_flags + (f" --backbone {args.backbone}" if args.backbone != "dt" else "")
         if args.download:
@@ -807,6 +829,8 @@ if __name__ == "__main__":
         sys.exit(f"error: checkpoint {ckpt_file} holds a {model.cfg.backbone} model, not --backbone {args.backbone}")
     state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
     state_std = np.asarray(pre["state_std"], dtype=np.float32)
+    if problem := check_protocol(args.protocol_context, args.protocol_rtg, model.cfg.max_length):
+        sys.exit(f"error: {problem}")
     args.rtg_scale = float(pre["rtg_scale"])
     model.set_dropout(0.0)  # paper: dropout disabled in finetuning
     with torch.no_grad():
@@ -842,7 +866,8 @@ if __name__ == "__main__":
         print(
             f"pretrained policy: normalized score {row['eval/normalized_score']:.2f}, return {row['eval/return']:.1f}"
         )
-        run.log({"iteration": 0, "env_steps": 0, **row})
+        run.log({"iteration": 0, "env_steps": 0, **row, **protocol_metrics(model, args, spec, state_mean, state_std,
+                                                                        device, 0)})  # fmt: skip
         if args.capture_video:
             capture_video(model, args, "pretrained", state_mean, state_std, device)
 
@@ -889,6 +914,7 @@ if __name__ == "__main__":
         t0 = time.time()
         evaluation = evaluate_policy(model, args, spec, state_mean, state_std, device, f"iteration {iteration}")
         times["eval"] = time.time() - t0
+        evaluation.update(protocol_metrics(model, args, spec, state_mean, state_std, device, iteration))  # no RNG used
 
         # TRY NOT TO MODIFY: logging and checkpoints
         score = evaluation["eval/normalized_score"]

@@ -1,6 +1,7 @@
 """GRPO-DT's pieces (grpo_dt.py) with values that can fail, and a resumable end-to-end run."""
 
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch_optimizer
-from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, run_script, saturated_model, script_env
+from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, one_line_error, run_script, saturated_model, script_env
 
 import grpo_dt
 from common.model import DecisionTransformer, DTConfig
@@ -584,3 +585,98 @@ def test_full_trajectory_groups_are_whole_episodes_from_one_start_cut_into_chunk
     expected = np.repeat(adv.reshape(-1), n_chunks)[has_step]
     np.testing.assert_allclose(buffer["advantage"].numpy(), expected.astype(np.float32))
     assert stats["sub/buffer_size"] == has_step.sum() and (buffer["born"] == iteration).all()
+
+
+# ---- the study's protocol flags: evaluations that draw on no training RNG ---------------------------------------
+
+PROTOCOL = ["eval/protocol_score", "eval/protocol_score_std", "eval/protocol_return", "eval/protocol_length",
+            "eval/stochastic_score", "eval/stochastic_score_std", "eval/stochastic_entropy"]  # fmt: skip
+
+
+def assert_same(a, b, where="checkpoint"):
+    """Nested dicts / lists of tensors, arrays and numbers: bitwise equal."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), where
+        for k in a:
+            assert_same(a[k], b[k], f"{where}[{k!r}]")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif dataclasses.is_dataclass(a):  # an environment snapshot
+        assert_same(*({f.name: getattr(x, f.name) for f in dataclasses.fields(x)} for x in (a, b)), where)
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    else:
+        assert a == b, where
+
+
+def test_protocol_flags_change_no_logged_value_nor_the_checkpoint(tiny_checkpoint, tmp_path):
+    """With --protocol-context/--protocol-rtg and --eval-stochastic every value both runs log (all but time/*) is
+    bitwise equal, and so are the final checkpoints: weights, optimisers, buffers, the numpy and torch RNG states.
+    At the native context and target the protocol's score is the native one (common/evaluation.py's loop sums the
+    rewards in another order: equal to 1e-9)."""
+    cache = os.path.join(str(tmp_path), "puredt_cache")
+    env = script_env(cache, MKL_CBWR="COMPATIBLE")  # one kernel path: two processes give bitwise-equal runs
+    base = [*SMALL, "--pretrained-path", tiny_checkpoint, "--iterations", "2", "--c-online", "2"]
+    ok(run_script("grpo_dt.py", [*base, "--run-dir", str(tmp_path / "plain")], env))
+    flags = ["--protocol-context", "2", "--protocol-rtg", "7200", "--eval-stochastic"]  # the hopper preset's g_online
+    ok(run_script("grpo_dt.py", [*base, *flags, "--run-dir", str(tmp_path / "flagged")], env))
+    plain, flagged = metrics_rows(tmp_path / "plain"), metrics_rows(tmp_path / "flagged")
+    assert [r["iteration"] for r in flagged] == [0, 1, 2]
+    for a, b in zip(plain, flagged):
+        assert {k: v for k, v in a.items() if not k.startswith("time/")} == {k: b[k] for k in a if k[:5] != "time/"}
+        assert all(k in b and math.isfinite(b[k]) for k in PROTOCOL), sorted(b)
+        assert "time/protocol_eval" in b and not any(k in a for k in PROTOCOL)
+        assert b["eval/protocol_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-9)
+        assert b["eval/protocol_length"] == b["eval/length"]
+    ckpts = [torch.load(tmp_path / d / "checkpoint.pt", weights_only=False) for d in ("plain", "flagged")]
+    for key in ("model_state", "ref_model_state", "optimizer", "kappa_optimizer", "numpy_rng", "torch_rng",
+                "replay", "sub_buffer", "env_steps", "n_policy_updates"):  # fmt: skip
+        assert_same(ckpts[0][key], ckpts[1][key], key)
+
+
+def test_protocol_evaluations_leave_every_rng_and_the_mode_as_they_were():
+    """One call: torch's, numpy's and random's global generators and a numpy Generator are where they were, the
+    model is back in train mode, the sampled score is a function of (seed, iteration) and the mean-action score
+    is grpo_dt's own evaluation's at the same context and target."""
+    import random
+
+    from common.envs import get_spec
+    from common.evaluation import protocol_evaluations
+
+    model = tiny_model(11, 3).train()
+    mean, std, spec = np.zeros(11, np.float32), np.ones(11, np.float32), get_spec("hopper-random-v2")
+    rng = np.random.default_rng(5)
+    before = (torch.get_rng_state(), np.random.get_state()[1].copy(), random.getstate(), rng.bit_generator.state)
+
+    def call(iteration):
+        return protocol_evaluations(model, "hopper-random-v2", spec.normalized_score, 3, 10_001, iteration, mean,
+                                    std, 1e-3, "cpu", 2, 3600.0, stochastic=(1, 3600.0))  # fmt: skip
+
+    out = call(4)
+    assert torch.equal(before[0], torch.get_rng_state()) and (before[1] == np.random.get_state()[1]).all()
+    assert before[2] == random.getstate() and before[3] == rng.bit_generator.state
+    assert model.training and all(m.training for m in model.modules())
+    returns, steps = grpo_dt.evaluate(model, "hopper-random-v2", 3, 3600.0, 2, mean, std, 1e-3, 10_001, "cpu", False)
+    assert out["eval/protocol_return"] == pytest.approx(returns.mean(), rel=1e-9)
+    assert out["eval/protocol_length"] == steps / 3
+    again, other = call(4), call(5)
+    assert {k: v for k, v in again.items() if k[:5] != "time/"} == {k: v for k, v in out.items() if k[:5] != "time/"}
+    assert other["eval/stochastic_score"] != out["eval/stochastic_score"]  # another iteration, other samples
+    assert out["eval/stochastic_entropy"] != other["eval/stochastic_entropy"]
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [(["--protocol-context", "2"], "go together"), (["--protocol-context", "6", "--protocol-rtg", "3600"], "K = 5"),
+     (["--protocol-context", "0", "--protocol-rtg", "3600"], "at least 1")],
+)  # fmt: skip
+def test_protocol_flag_mistakes_are_one_line_errors(tiny_checkpoint, tmp_path, flags, message):
+    out = run_script("grpo_dt.py", [*SMALL, "--pretrained-path", tiny_checkpoint, "--run-dir", str(tmp_path / "r"),
+                                    *flags], script_env(tmp_path / "cache"))  # fmt: skip
+    line = one_line_error(out)
+    assert line.startswith("error: ") and message in line
+    assert not os.path.exists(tmp_path / "r" / "metrics.jsonl")
