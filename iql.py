@@ -49,7 +49,7 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, returns_to_go, sample_segments
 from common.envs import DatasetError, get_spec, transform_reward
-from common.evaluation import evaluate
+from common.evaluation import check_protocol, evaluate, protocol_evaluations
 from common.model import ContextWindow, build_optimizer, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
@@ -66,7 +66,7 @@ from common.td3 import polyak_update
 from common.video import record_episode
 
 # Per-dataset values (docs/iql.md, implementation details 2-5). Yan et al.'s code is the source wherever its values
-# carry over (get_args.py defaults and the per-dataset flags of its readme.md commands, REFERENCE.md section 2):
+# carry over (get_args.py defaults and the per-dataset flags of its readme.md commands):
 #   expectile, beta: get_args.py's IQL_ratio 0.7 / IQL_beta 3, "adroit: 0.9 / 10". Their code names no AntMaze value:
 #     0.9 / 10 there is IQL's own AntMaze setting (Kostrikov et al. 2021, also CORL's) (decision);
 #   critic_lr, gamma: 1e-3 / 0.99 by default; 2e-4 on Adroit and AntMaze, gamma 0.998 on AntMaze (readme);
@@ -79,8 +79,9 @@ from common.video import record_episode
 #     RTG scale that this project does not use, so these are odt_td3.py's: both = the paper's g_online (decision);
 #   replay_size: 1000 by default, 5000 Adroit, 2000 AntMaze (readme);
 #   min_env_steps: the readme's minimum_sapairs_per_iter: 1000 on random, Adroit and AntMaze datasets;
-#   pretrain_updates: the pretraining length of every method here (ODT's, REFERENCE.md section 1), used when the DT
-#     checkpoint does not record its own (paper appendix: IQL's pretraining matches the other methods').
+#   pretrain_updates: the pretraining length of every method here (odt_td3.py's: ODT's main.py default 5000 and Yan
+#     et al.'s readme commands), used when the DT checkpoint does not record its own (paper appendix: IQL's
+#     pretraining matches the other methods').
 _COLUMNS = ("expectile", "beta", "critic_lr", "gamma", "batch_size", "learning_rate", "weight_decay", "eval_context",
             "eval_rtg", "online_rtg", "replay_size", "min_env_steps", "pretrain_updates")  # fmt: skip
 _TABLE = {
@@ -220,6 +221,12 @@ class Args:
     """evaluate every this many iterations (project convention: every iteration)"""
     eval_episodes: int = 10
     """evaluation episodes (mean action, eval_rtg), batched"""
+    protocol_context: Optional[int] = None
+    """the study's common protocol: a second mean-action evaluation at this context (with --protocol-rtg; <= K)"""
+    protocol_rtg: Optional[float] = None
+    """the common protocol's target return, in raw reward units"""
+    eval_stochastic: bool = False
+    """also score the policy as its rollouts act (sampled), drawing from its own seeded generator"""
     capture_video: bool = False
     """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
     log_every: int = 100
@@ -247,6 +254,24 @@ def resolve(args: Args) -> Args:
     return args
 
 
+def validate_args(args: Args) -> None:
+    """Reject nonsense values once presets are resolved, before any work: one line each (UserError)."""
+    check_args(
+        args,
+        positive=("iterations", "save_every", "generated_steps", "updates_per_iter", "batch_size", "eval_context",
+                  "replay_size", "rollout_envs", "learning_rate", "warmup_steps", "grad_clip", "temperature_lr",
+                  "beta", "critic_lr", "critic_hidden", "time_bits", "eval_every", "eval_episodes", "log_every"),
+        non_negative=("critic_pretrain_steps", "min_env_steps", "weight_decay", "sup_coeff", "rl_coeff",
+                      "critic_weight_decay"),
+        unit_open=("expectile",),
+        unit_half_open=("gamma", "tau"),
+    )  # fmt: skip
+    if not 0 <= args.dropout < 1:
+        raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
+    if args.pretrained_path is not None:  # the checkpoint decides these: one set otherwise is an error, not ignored
+        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("context", "rtg_scale"))
+
+
 def pretrain_flags_for(args: Args) -> str:
     """The flags pretrain_dt.py runs with: ``--pretrain-flags``, plus this run's data source where they omit it.
 
@@ -260,7 +285,8 @@ def pretrain_flags_for(args: Args) -> str:
     return flags
 
 
-# ALGO LOGIC: the pieces of IQL with a DT actor, as plain functions
+# ALGO LOGIC: the pieces of IQL with a DT actor as plain functions, in the algorithm's order: the critic (pretrained
+# here; the DT comes from pretrain_dt.py), online rollouts, the replay, the updates, the evaluation
 
 
 def binarize_timesteps(timesteps: torch.Tensor, bits: int) -> torch.Tensor:
@@ -313,95 +339,6 @@ class IQLCritic(nn.Module):
         return self.v(self._inputs([states], timesteps)).squeeze(-1)
 
 
-def expectile_loss(diff: torch.Tensor, expectile: float, mask: torch.Tensor) -> torch.Tensor:
-    """IQL's asymmetric L2 (Kostrikov et al. 2021, Eq. 5): |tau - 1(u < 0)| * u^2, u = Q - V, mean over real positions.
-
-    u > 0 (V below Q) weighs tau, u < 0 weighs 1 - tau, so tau > 0.5 pulls V toward an upper expectile of Q.
-    """
-    weight = torch.abs(expectile - (diff < 0).to(diff.dtype))
-    return masked_mean(weight * diff**2, mask)
-
-
-def q_target(rewards, terminals, next_v, gamma: float) -> torch.Tensor:
-    """IQL's Q target r + gamma * (1 - done) * V'(s'); ``terminals`` marks true terminals (a time-out bootstraps)."""
-    return rewards + gamma * (1.0 - terminals) * next_v
-
-
-def awr_weights(advantage: torch.Tensor, beta: float, max_weight: float = EXP_ADV_MAX) -> torch.Tensor:
-    """IQL's advantage weights exp(beta * (Q - V)), clamped at ``max_weight`` (Yan et al.: 100), no gradient."""
-    return torch.exp(beta * advantage.detach()).clamp(max=max_weight)
-
-
-def awr_loss(log_prob: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """-mean over real positions of w * log pi(a | context): log_prob, weights, mask [B, K]."""
-    return -masked_mean(weights * log_prob, mask)
-
-
-def iql_critic_loss(critic, critic_target, batch: dict, expectile: float, gamma: float):
-    """Yan et al.'s ``critic_step_stochastic_IQL`` on one batch of windows; every real position is a transition.
-
-    V regresses toward the target twin's min Q at the data action (expectile); Q1, Q2 toward
-    r + gamma (1 - done) V_target(s'). Returns (loss = v_loss + q_loss, advantage Q' - V [B, K] detached, stats).
-    """
-    mask, t = batch["mask"], batch["timesteps"]
-    with torch.no_grad():
-        tq1, tq2 = critic_target(batch["states"], batch["actions"], t)
-        target_q = torch.minimum(tq1, tq2)  # [B, K]
-        # decision: the next state's timestep is t + 1 (Yan et al. pass t, the same step's)
-        next_v = critic_target.value(batch["next_states"], t + 1)
-        y = q_target(batch["critic_rewards"], batch["terminals"], next_v, gamma)
-    v = critic.value(batch["states"], t)
-    advantage = target_q - v
-    v_loss = expectile_loss(advantage, expectile, mask)
-    q1, q2 = critic(batch["states"], batch["actions"], t)
-    q_loss = masked_mean((q1 - y) ** 2 + (q2 - y) ** 2, mask)
-    stats = {"v_loss": v_loss.detach(), "q_loss": q_loss.detach(), "q1": masked_mean(q1.detach(), mask),
-             "v": masked_mean(v.detach(), mask)}  # fmt: skip
-    return v_loss + q_loss, advantage.detach(), stats
-
-
-def iql_actor_loss(mu, log_std, actions, mask, advantage, temperature, args: Args):
-    """sup_coeff * (NLL - temperature * H) + rl_coeff * AWR (Yan et al.'s train_step_stochastic, IQL branch).
-
-    mu, log_std, actions [B, K, act]; mask, advantage [B, K]. The supervised term is ODT's loss_fn;
-    the AWR term weighs the log-likelihood of the replay action at each real position by
-    exp(beta * (Q' - V)) clamped at 100. Returns (loss, stats) with the entropy estimate for the dual step.
-    """
-    log_prob = tanh_gaussian_log_prob(mu, log_std, actions)  # [B, K], summed over action dimensions
-    log_likelihood = masked_mean(log_prob, mask)
-    entropy = masked_mean(tanh_gaussian_entropy(mu, log_std), mask)
-    sup = -(log_likelihood + (temperature.detach() * entropy if args.entropy_reg else 0.0))
-    weights = awr_weights(advantage, args.beta)  # advantage = Q'(s, a) - V(s) of the critic step
-    rl = awr_loss(log_prob, weights, mask)
-    loss = args.sup_coeff * sup + args.rl_coeff * rl
-    stats = {"nll": -log_likelihood.detach(), "entropy": entropy.detach(), "awr_loss": rl.detach(),
-             "awr_weight": masked_mean(weights, mask), "awr_clip_frac": masked_mean((weights >= EXP_ADV_MAX).float(),
-                                                                                    mask)}  # fmt: skip
-    return loss, entropy, stats
-
-
-def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
-    """ODT's hindsight return relabeling, which Yan et al.'s replay keeps: RTG tokens = achieved return-to-go.
-
-    A rollout conditions on online_rtg minus the rewards so far (kept as ``rollout_rtg``); for training every
-    step's RTG token becomes rtg_scale * sum of the rewards that followed it. The critic ignores RTG tokens.
-    """
-    trajectory["rtg"] = returns_to_go(trajectory["rewards"], rtg_scale)
-    return trajectory
-
-
-def seed_replay(trajectories: list[dict], replay_size: int) -> list[dict]:
-    """ODT: the replay starts with the ``replay_size`` highest-return offline trajectories, ascending by return."""
-    returns = np.array([float(np.sum(t["rewards"])) for t in trajectories])
-    order = np.argsort(returns, kind="stable")[-replay_size:]
-    return [trajectories[i] for i in order]
-
-
-def push_fifo(replay: list[dict], new: list[dict], replay_size: int) -> list[dict]:
-    """Append new trajectories and keep the newest ``replay_size``."""
-    return (replay + new)[-replay_size:]
-
-
 def with_next_observations(trajectory: dict) -> dict:
     """Give a trajectory ``next_observations`` if its file has none: obs[t+1], and obs[T-1] for the last step."""
     if "next_observations" not in trajectory:
@@ -410,25 +347,7 @@ def with_next_observations(trajectory: dict) -> dict:
     return trajectory
 
 
-def flatten_replay(trajectories: list[dict], state_mean, state_std, env_id: str) -> dict:
-    """Concatenate trajectories once per iteration into flat arrays, with next states and the critic's rewards."""
-    cat, family = np.concatenate, get_spec(env_id).family
-    lengths = np.array([len(t["rewards"]) for t in trajectories])
-
-    def norm(key):
-        return ((cat([t[key] for t in trajectories]) - state_mean) / state_std).astype(np.float32)
-
-    return {
-        "lengths": lengths,
-        "offsets": cat([[0], np.cumsum(lengths)[:-1]]),
-        "states": norm("observations"),
-        "next_states": norm("next_observations"),
-        "actions": cat([t["actions"] for t in trajectories]).astype(np.float32),
-        "rtg": cat([t["rtg"] for t in trajectories]).astype(np.float32),
-        "critic_rewards": transform_reward(family, cat([t["rewards"] for t in trajectories]).astype(np.float32)),
-        "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
-        "timesteps": cat([np.arange(n) for n in lengths]),
-    }
+# ALGO LOGIC: online rollouts
 
 
 @torch.no_grad()
@@ -472,22 +391,194 @@ def collect_trajectories(model, env_id, n, seed, online_rtg, context, state_mean
     return trajectories, steps
 
 
-def validate_args(args: Args) -> None:
-    """Reject nonsense values once presets are resolved, before any work: one line each (UserError)."""
-    check_args(
-        args,
-        positive=("iterations", "save_every", "generated_steps", "updates_per_iter", "batch_size", "eval_context",
-                  "replay_size", "rollout_envs", "learning_rate", "warmup_steps", "grad_clip", "temperature_lr",
-                  "beta", "critic_lr", "critic_hidden", "time_bits", "eval_every", "eval_episodes", "log_every"),
-        non_negative=("critic_pretrain_steps", "min_env_steps", "weight_decay", "sup_coeff", "rl_coeff",
-                      "critic_weight_decay"),
-        unit_open=("expectile",),
-        unit_half_open=("gamma", "tau"),
-    )  # fmt: skip
-    if not 0 <= args.dropout < 1:
-        raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
-    if args.pretrained_path is not None:  # the checkpoint decides these: one set otherwise is an error, not ignored
-        check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("context", "rtg_scale"))
+def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
+    """ODT's hindsight return relabeling, which Yan et al.'s replay keeps: RTG tokens = achieved return-to-go.
+
+    A rollout conditions on online_rtg minus the rewards so far (kept as ``rollout_rtg``); for training every
+    step's RTG token becomes rtg_scale * sum of the rewards that followed it. The critic ignores RTG tokens.
+    """
+    trajectory["rtg"] = returns_to_go(trajectory["rewards"], rtg_scale)
+    return trajectory
+
+
+def collect_iteration(model, args: Args, state_mean, state_std, device, n_episodes: int) -> tuple[list, int]:
+    """One iteration's exploration: rounds of ``rollout_envs`` trajectories at online_rtg until at least
+    ``min_env_steps`` new steps, at least one round (Yan et al.'s main.py online_tuning: ``while True``, rollouts,
+    ``if tot_len >= minimum_sapairs_per_iter: break``). A round's reset seeds continue from the episodes so far.
+    Returns (the trajectories, their steps)."""
+    new_trajs, steps = [], 0
+    while steps == 0 or steps < args.min_env_steps:
+        seed = args.seed * ROLLOUT_SEED_STRIDE + n_episodes + len(new_trajs)
+        trajs, s = collect_trajectories(model, args.env_id, args.rollout_envs, seed, args.online_rtg, args.eval_context,
+                                        state_mean, state_std, args.rtg_scale, device)  # fmt: skip
+        new_trajs += trajs
+        steps += s
+    return new_trajs, steps
+
+
+# ALGO LOGIC: the replay (ODT's ReplayBuffer: trajectories, FIFO)
+
+
+def seed_replay(trajectories: list[dict], replay_size: int) -> list[dict]:
+    """ODT: the replay starts with the ``replay_size`` highest-return offline trajectories, ascending by return."""
+    returns = np.array([float(np.sum(t["rewards"])) for t in trajectories])
+    order = np.argsort(returns, kind="stable")[-replay_size:]
+    return [trajectories[i] for i in order]
+
+
+def push_fifo(replay: list[dict], new: list[dict], replay_size: int) -> list[dict]:
+    """Append new trajectories and keep the newest ``replay_size``."""
+    return (replay + new)[-replay_size:]
+
+
+def flatten_replay(trajectories: list[dict], state_mean, state_std, env_id: str) -> dict:
+    """Concatenate trajectories once per iteration into flat arrays, with next states and the critic's rewards."""
+    cat, family = np.concatenate, get_spec(env_id).family
+    lengths = np.array([len(t["rewards"]) for t in trajectories])
+
+    def norm(key):
+        return ((cat([t[key] for t in trajectories]) - state_mean) / state_std).astype(np.float32)
+
+    return {
+        "lengths": lengths,
+        "offsets": cat([[0], np.cumsum(lengths)[:-1]]),
+        "states": norm("observations"),
+        "next_states": norm("next_observations"),
+        "actions": cat([t["actions"] for t in trajectories]).astype(np.float32),
+        "rtg": cat([t["rtg"] for t in trajectories]).astype(np.float32),
+        "critic_rewards": transform_reward(family, cat([t["rewards"] for t in trajectories]).astype(np.float32)),
+        "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
+        "timesteps": cat([np.arange(n) for n in lengths]),
+    }
+
+
+# ALGO LOGIC: the updates (Yan et al.'s trainer.py, IQL)
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float, mask: torch.Tensor) -> torch.Tensor:
+    """IQL's asymmetric L2 (Kostrikov et al. 2021, Eq. 5): |tau - 1(u < 0)| * u^2, u = Q - V, mean over real positions.
+
+    u > 0 (V below Q) weighs tau, u < 0 weighs 1 - tau, so tau > 0.5 pulls V toward an upper expectile of Q.
+    """
+    weight = torch.abs(expectile - (diff < 0).to(diff.dtype))
+    return masked_mean(weight * diff**2, mask)
+
+
+def q_target(rewards, terminals, next_v, gamma: float) -> torch.Tensor:
+    """IQL's Q target r + gamma * (1 - done) * V'(s'); ``terminals`` marks true terminals (a time-out bootstraps)."""
+    return rewards + gamma * (1.0 - terminals) * next_v
+
+
+def iql_critic_loss(critic, critic_target, batch: dict, expectile: float, gamma: float):
+    """Yan et al.'s ``critic_step_stochastic_IQL`` on one batch of windows; every real position is a transition.
+
+    V regresses toward the target twin's min Q at the data action (expectile); Q1, Q2 toward
+    r + gamma (1 - done) V_target(s'). Returns (loss = v_loss + q_loss, advantage Q' - V [B, K] detached, stats).
+    """
+    mask, t = batch["mask"], batch["timesteps"]
+    with torch.no_grad():
+        tq1, tq2 = critic_target(batch["states"], batch["actions"], t)
+        target_q = torch.minimum(tq1, tq2)  # [B, K]
+        # decision: the next state's timestep is t + 1 (Yan et al. pass t, the same step's)
+        next_v = critic_target.value(batch["next_states"], t + 1)
+        y = q_target(batch["critic_rewards"], batch["terminals"], next_v, gamma)
+    v = critic.value(batch["states"], t)
+    advantage = target_q - v
+    v_loss = expectile_loss(advantage, expectile, mask)
+    q1, q2 = critic(batch["states"], batch["actions"], t)
+    q_loss = masked_mean((q1 - y) ** 2 + (q2 - y) ** 2, mask)
+    stats = {"v_loss": v_loss.detach(), "q_loss": q_loss.detach(), "q1": masked_mean(q1.detach(), mask),
+             "v": masked_mean(v.detach(), mask)}  # fmt: skip
+    return v_loss + q_loss, advantage.detach(), stats
+
+
+def awr_weights(advantage: torch.Tensor, beta: float, max_weight: float = EXP_ADV_MAX) -> torch.Tensor:
+    """IQL's advantage weights exp(beta * (Q - V)), clamped at ``max_weight`` (Yan et al.: 100), no gradient."""
+    return torch.exp(beta * advantage.detach()).clamp(max=max_weight)
+
+
+def awr_loss(log_prob: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """-mean over real positions of w * log pi(a | context): log_prob, weights, mask [B, K]."""
+    return -masked_mean(weights * log_prob, mask)
+
+
+def iql_actor_loss(mu, log_std, actions, mask, advantage, temperature, args: Args):
+    """sup_coeff * (NLL - temperature * H) + rl_coeff * AWR (Yan et al.'s train_step_stochastic, IQL branch).
+
+    mu, log_std, actions [B, K, act]; mask, advantage [B, K]. The supervised term is ODT's loss_fn;
+    the AWR term weighs the log-likelihood of the replay action at each real position by
+    exp(beta * (Q' - V)) clamped at 100. Returns (loss, stats) with the entropy estimate for the dual step.
+    """
+    log_prob = tanh_gaussian_log_prob(mu, log_std, actions)  # [B, K], summed over action dimensions
+    log_likelihood = masked_mean(log_prob, mask)
+    entropy = masked_mean(tanh_gaussian_entropy(mu, log_std), mask)
+    sup = -(log_likelihood + (temperature.detach() * entropy if args.entropy_reg else 0.0))
+    weights = awr_weights(advantage, args.beta)  # advantage = Q'(s, a) - V(s) of the critic step
+    rl = awr_loss(log_prob, weights, mask)
+    loss = args.sup_coeff * sup + args.rl_coeff * rl
+    stats = {"nll": -log_likelihood.detach(), "entropy": entropy.detach(), "awr_loss": rl.detach(),
+             "awr_weight": masked_mean(weights, mask), "awr_clip_frac": masked_mean((weights >= EXP_ADV_MAX).float(),
+                                                                                    mask)}  # fmt: skip
+    return loss, entropy, stats
+
+
+@dataclass
+class Nets:
+    """What trains, with its optimisers: the DT actor and the IQL critic with its Polyak target."""
+
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer  # LAMB; Adam on biases and LayerNorm
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    temperature_optimizer: torch.optim.Optimizer
+    critic: IQLCritic
+    critic_target: IQLCritic
+    critic_optimizer: torch.optim.Optimizer
+
+
+def update_block(nets: Nets, flat: dict, n_steps: int, actor: bool, args: Args, rng, device, n_updates: int,
+                 target_entropy: float) -> tuple[dict, int]:  # fmt: skip
+    """``n_steps`` IQL critic steps, each on a new batch and (``actor``: online) followed by one actor step on that
+    batch, then the target critic's Polyak step (Yan et al.'s train_iteration with actor interval 1 for IQL;
+    pretraining passes actor=False). Returns (the block's mean statistics, the actor-update count after it)."""
+    stats: dict[str, list] = {}
+    model, critic = nets.model, nets.critic
+    # the policy's gradient clip covers the optimizer's parameters, not the temperature (own optimizer and gradient)
+    policy_params = [p for group in nets.optimizer.param_groups for p in group["params"]]
+    model.train()
+    for _ in range(n_steps):
+        batch = sample_segments(flat, args.context, args.batch_size, rng, device)
+        mask = batch["mask"]  # [B, K] True on real steps
+        critic_loss, advantage, cstats = iql_critic_loss(critic, nets.critic_target, batch, args.expectile, args.gamma)
+        check_finite(f"update {n_updates + 1}", critic_loss=critic_loss)
+        nets.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        nets.critic_optimizer.step()
+        cstats["critic_loss"] = critic_loss.detach()
+        if actor:
+            mu, log_std = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)
+            temperature = model.temperature
+            loss, entropy, astats = iql_actor_loss(mu, log_std, batch["actions"], mask, advantage, temperature, args)
+            nets.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(policy_params, args.grad_clip)
+            check_finite(f"update {n_updates + 1}", actor_loss=loss, grad_norm=grad_norm)
+            nets.optimizer.step()
+            nets.scheduler.step()
+            if args.entropy_reg:  # ODT's dual step: the temperature rises while H < -dim(A), falls while H > it
+                temperature_loss = temperature * (entropy - target_entropy).detach()
+                nets.temperature_optimizer.zero_grad(set_to_none=True)
+                temperature_loss.backward()
+                nets.temperature_optimizer.step()
+            cstats.update(astats, actor_loss=loss.detach(), grad_norm=grad_norm, temperature=temperature.detach())
+            n_updates += 1
+        # Yan et al. update the target critic after each actor step; in IQL every critic step has one
+        polyak_update(nets.critic_target, critic, args.tau)
+        for k, v in cstats.items():
+            stats.setdefault(k, []).append(float(v))
+    return {f"train/{k}": float(np.mean(v)) for k, v in stats.items()}, n_updates
+
+
+# ALGO LOGIC: evaluation
 
 
 def divergence_bounds(stats: dict, target_entropy: float, critic_rewards: np.ndarray, gamma: float) -> dict:
@@ -541,13 +632,13 @@ if __name__ == "__main__":
     if args.critic_pretrain_steps is None:  # as many critic steps as the DT had (Yan et al. interleave them)
         args.critic_pretrain_steps = pretrained_updates
     model.set_dropout(args.dropout)
+    if (problem := check_protocol(args.protocol_context, args.protocol_rtg, args.context)) is not None:
+        sys.exit(f"error: {problem}")
     print("resolved config:", json.dumps(asdict(args)))
     write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} ({pretrained_updates} updates ({updates_from}), "
           f"data {pre.get('dataset_source')})")  # fmt: skip
     optimizer = build_optimizer(model, args.learning_rate, args.weight_decay)  # LAMB; Adam on biases and LayerNorm
-    # the policy's gradient clip covers the optimizer's parameters, not the temperature (own optimizer and gradient)
-    policy_params = [p for group in optimizer.param_groups for p in group["params"]]
     # ODT keeps one warmup schedule over pretraining and finetuning: continue it where the DT's pretraining ended
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: min((pretrained_updates + step + 1) / args.warmup_steps, 1.0)
@@ -562,6 +653,7 @@ if __name__ == "__main__":
         with_next_observations(t)
         t["rtg"] = returns_to_go(t["rewards"], args.rtg_scale)
     replay = seed_replay(offline, args.replay_size)
+    nets = Nets(model, optimizer, scheduler, temperature_optimizer, critic, critic_target, critic_optimizer)
     env_steps, n_episodes, n_updates = 0, 0, 0
 
     # TRY NOT TO MODIFY: resume (replay, critic, targets, optimizers, RNG and counters included)
@@ -598,47 +690,17 @@ if __name__ == "__main__":
         check_finite(f"update {n_updates}", eval_return=returns)
         return returns, lengths
 
-    # ALGO LOGIC: one block of updates: per step one IQL critic step, then (online) one actor step on the same batch
-    def train_steps(flat: dict, n_steps: int, actor: bool) -> dict:
-        global n_updates
-        stats: dict[str, list] = {}
-        model.train()
-        for _ in range(n_steps):
-            batch = sample_segments(flat, args.context, args.batch_size, rng, device)
-            mask = batch["mask"]  # [B, K] True on real steps
-            critic_loss, advantage, cstats = iql_critic_loss(critic, critic_target, batch, args.expectile, args.gamma)
-            check_finite(f"update {n_updates + 1}", critic_loss=critic_loss)
-            critic_optimizer.zero_grad(set_to_none=True)
-            critic_loss.backward()
-            critic_optimizer.step()
-            cstats["critic_loss"] = critic_loss.detach()
-            if actor:
-                mu, log_std = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)
-                temperature = model.temperature
-                loss, entropy, astats = iql_actor_loss(mu, log_std, batch["actions"], mask, advantage, temperature,
-                                                       args)  # fmt: skip
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(policy_params, args.grad_clip)
-                check_finite(f"update {n_updates + 1}", actor_loss=loss, grad_norm=grad_norm)
-                optimizer.step()
-                scheduler.step()
-                if args.entropy_reg:  # ODT's dual step: the temperature rises while H < -dim(A), falls while H > it
-                    temperature_loss = temperature * (entropy - target_entropy).detach()
-                    temperature_optimizer.zero_grad(set_to_none=True)
-                    temperature_loss.backward()
-                    temperature_optimizer.step()
-                cstats.update(astats, actor_loss=loss.detach(), grad_norm=grad_norm, temperature=temperature.detach())
-                n_updates += 1
-            # Yan et al. update the target critic after each actor step; in IQL every critic step has one
-            polyak_update(critic_target, critic, args.tau)
-            for k, v in cstats.items():
-                stats.setdefault(k, []).append(float(v))
-        return {f"train/{k}": float(np.mean(v)) for k, v in stats.items()}
+    def protocol(iteration: int) -> dict:  # the study's common protocol, the sampled policy: no training RNG drawn
+        return protocol_evaluations(
+            model, args.env_id, spec.normalized_score, args.eval_episodes, args.seed + EVAL_SEED_OFFSET, iteration,
+            state_mean, state_std, args.rtg_scale, device, args.protocol_context, args.protocol_rtg,
+            (args.eval_context, args.online_rtg) if args.eval_stochastic else None, None, reward_fn=None,
+        )  # fmt: skip
 
     # ALGO LOGIC: the pretrained DT's score, then critic pretraining on the offline data (the DT does not move)
     if ck is None:
         returns, lengths = run_eval()
+        protocol_row = protocol(0)  # the pretrained DT, which critic pretraining does not move
         score = spec.normalized_score(returns)
         print(f"pretrained policy: normalized score {score.mean():.2f}, return {returns.mean():.1f}")
         t0 = time.time()
@@ -646,7 +708,7 @@ if __name__ == "__main__":
         done, pstats = 0, {}
         while done < args.critic_pretrain_steps:
             chunk = min(args.log_every, args.critic_pretrain_steps - done)
-            pstats = train_steps(flat, chunk, actor=False)
+            pstats, n_updates = update_block(nets, flat, chunk, False, args, rng, device, n_updates, target_entropy)
             done += chunk
             print(f"critic pretrain {done}/{args.critic_pretrain_steps}  " + "  ".join(
                 f"{k[6:]} {v:.4f}" for k, v in pstats.items()) + f"  ({time.time() - t0:.0f}s)")  # fmt: skip
@@ -655,7 +717,8 @@ if __name__ == "__main__":
         del flat
         run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
                  "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
-                 "eval/length": float(lengths.mean()), **pstats, "time/pretrain": time.time() - t0})  # fmt: skip
+                 "eval/length": float(lengths.mean()), **pstats, "time/pretrain": time.time() - t0,
+                 **protocol_row})  # fmt: skip
         save(0)
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -663,15 +726,8 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: exploration rollouts at online_rtg, rounds until at least min_env_steps new steps
         t0 = time.time()
-        new_trajs, steps = [], 0
-        while steps == 0 or steps < args.min_env_steps:
-            seed = args.seed * ROLLOUT_SEED_STRIDE + n_episodes
-            trajs, s = collect_trajectories(model, args.env_id, args.rollout_envs, seed, args.online_rtg,
-                                            args.eval_context, state_mean, state_std, args.rtg_scale,
-                                            device)  # fmt: skip
-            new_trajs += trajs
-            steps += s
-            n_episodes += len(trajs)
+        new_trajs, steps = collect_iteration(model, args, state_mean, state_std, device, n_episodes)
+        n_episodes += len(new_trajs)
         new_trajs = [hindsight_relabel(t, args.rtg_scale) for t in new_trajs]  # Yan et al.'s replay relabels (ODT)
         replay = push_fifo(replay, new_trajs, args.replay_size)
         env_steps += steps
@@ -680,7 +736,8 @@ if __name__ == "__main__":
         # ALGO LOGIC: critic and actor steps on length-proportional samples of the replay
         t0 = time.time()
         flat = flatten_replay(replay, state_mean, state_std, args.env_id)
-        stats = train_steps(flat, args.updates_per_iter, actor=True)
+        stats, n_updates = update_block(nets, flat, args.updates_per_iter, True, args, rng, device, n_updates,
+                                        target_entropy)  # fmt: skip
         check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy, flat["critic_rewards"],
                                                                       args.gamma))  # before any save  # fmt: skip
         times["updates"] = time.time() - t0
@@ -697,7 +754,8 @@ if __name__ == "__main__":
             times["eval"] = time.time() - t0
             score = spec.normalized_score(returns)
             row.update({"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
-                        "eval/return": float(returns.mean()), "eval/length": float(lengths.mean())})  # fmt: skip
+                        "eval/return": float(returns.mean()), "eval/length": float(lengths.mean()),
+                        **protocol(iteration)})  # fmt: skip
         row.update({f"time/{k}": v for k, v in times.items()})
         run.log(row)
         print(

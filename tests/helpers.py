@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import torch
 
 from common.model import DecisionTransformer, DTConfig
@@ -86,6 +87,24 @@ def metrics_rows(run_dir) -> list[dict]:
     """The rows of a run's metrics.jsonl."""
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         return [json.loads(r) for r in f]
+
+
+def assert_same(a, b, where=""):
+    """Nested checkpoint contents equal exactly (tensors, arrays, numbers, containers)."""
+    if isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            assert_same(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
 
 
 def saturated_model(state_dim, act_dim, seed=0, context=1, positive=False):

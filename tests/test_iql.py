@@ -321,6 +321,33 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path,
     # interrupted after iteration 2 (a checkpoint every iteration), resumed to 3
     part, _ = run_script([*pre, "--iterations", "2", "--save-every", "1"], tmp_path / "part", cache)
     assert [r["iteration"] for r in part] == [0, 1, 2]
+    # the schedule (Yan et al.'s train_iteration, actor interval 1): 4 critic pretraining steps, then per iteration
+    # 3 critic steps each followed by an actor step; the warmup counts actor steps only
+    ck2 = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)
+    assert (ck2["n_updates"], ck2["scheduler"]["last_epoch"]) == (6, 6)
+    assert {int(s["step"]) for s in ck2["critic_optimizer"]["state"].values()} == {10}
+    # the study's protocol flags log more and change nothing else: metrics, weights, optimisers, RNG states
+    flags = ["--protocol-context", "5", "--protocol-rtg", "3600", "--eval-stochastic"]  # = the native C and G
+    flagged, _ = run_script([*pre, "--iterations", "2", "--save-every", "1", *flags], tmp_path / "flagged", cache)
+    for a, b in zip(part, flagged):
+        assert {k: v for k, v in a.items() if not k.startswith("time/")} == {
+            k: v for k, v in b.items() if k in a and not k.startswith("time/")
+        }
+        assert b["eval/protocol_score"] == b["eval/normalized_score"]  # the same evaluation: same C, G, seeds
+        assert np.isfinite(b["eval/stochastic_score"]) and np.isfinite(b["eval/stochastic_entropy"])
+    ckf = torch.load(tmp_path / "flagged" / "checkpoint.pt", weights_only=False)
+    for key in (
+        "model_state",
+        "critic_state",
+        "critic_target_state",
+        "optimizer",
+        "critic_optimizer",
+        "numpy_rng",
+        "torch_rng",
+        "env_steps",
+        "n_updates",
+    ):
+        helpers.assert_same(ckf[key], ck2[key], key)
     resumed, out = run_script([*pre, "--iterations", "3", "--resume"], tmp_path / "part", cache)
     assert "resumed from" in out and "critic pretrain" not in out
     assert [r["iteration"] for r in resumed] == [0, 1, 2, 3]
