@@ -51,6 +51,7 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import load_trajectories, returns_to_go, sample_segments, state_mean_std
 from common.envs import DatasetError, get_spec, transform_reward
+from common.evaluation import check_protocol, protocol_evaluations
 from common.model import (
     ContextWindow,
     DecisionTransformer,
@@ -174,6 +175,13 @@ class Args:
     """online iterations (ODT's outer loop; paper: more than Yan et al. report, unspecified; an argument)"""
     pretrain_updates: Optional[int] = None
     """actor updates of offline pretraining (preset: ODT's, e.g. 5000 on hopper)"""
+    pretrain_learning_rate: Optional[float] = None
+    """LAMB learning rate of the DT during pretraining (default: --learning-rate)"""
+    pretrain_batch_size: Optional[int] = None
+    """segments per pretraining update (default: --batch-size)"""
+    pretrain_seed: Optional[int] = None
+    """seed of the networks' initialisation, the pretraining and a generated stand-in; the online phase is then
+    reseeded with --seed, so runs of several --seed share one pretraining (default: --seed, one stream)"""
     actor_steps: int = 300
     """policy updates per iteration (their --num_updates_per_online_iter 300)"""
     actor_update_interval: Optional[int] = None
@@ -242,6 +250,13 @@ class Args:
     """evaluate every this many iterations (project convention: every iteration; ODT: 10)"""
     eval_episodes: int = 10
     """evaluation episodes (mean/deterministic action, eval_rtg), batched"""
+    protocol_context: Optional[int] = None
+    """the study's common protocol: a second mean-action evaluation at this context (with --protocol-rtg; <= K)"""
+    protocol_rtg: Optional[float] = None
+    """the common protocol's target return, in raw reward units"""
+    eval_stochastic: bool = False
+    """also score the policy as its rollouts act (ODT samples; ODT+TD3 adds its exploration noise to the mean
+    action), every draw from the evaluation's own seeded generator"""
     capture_video: bool = False
     """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
     log_every: int = 100
@@ -264,6 +279,14 @@ def resolve(args: Args) -> Args:
         args.eval_context = min(args.eval_context, args.context)
     if args.mode == "odt":
         args.alpha, args.pretrain_alpha = 0.0, 0.0  # ODT = alpha 0, no critic
+    pretraining = (args.pretrain_learning_rate, args.pretrain_batch_size, args.pretrain_seed)
+    if args.pretrained_path is not None and any(v is not None for v in pretraining):
+        raise UserError("--pretrain-learning-rate, --pretrain-batch-size and --pretrain-seed set the pretraining "
+                        "here; with --pretrained-path there is none")  # fmt: skip
+    if args.pretrain_learning_rate is None:
+        args.pretrain_learning_rate = args.learning_rate
+    if args.pretrain_batch_size is None:
+        args.pretrain_batch_size = args.batch_size
     if args.exp_name is None:
         args.exp_name = args.mode
     if args.run_dir is None:
@@ -276,7 +299,8 @@ def validate_args(args: Args) -> None:
     check_args(
         args,
         positive=("iterations", "save_every", "generated_steps", "actor_steps", "batch_size", "context",
-                  "eval_context", "rtg_scale", "replay_size", "rollout_envs", "learning_rate", "warmup_steps",
+                  "eval_context", "rtg_scale", "replay_size", "pretrain_learning_rate", "pretrain_batch_size",
+                  "rollout_envs", "learning_rate", "warmup_steps",
                   "grad_clip", "hidden_size", "n_layer", "n_head", "init_temperature", "temperature_lr", "critic_lr",
                   "critic_hidden", "eval_every", "eval_episodes", "log_every", "actor_update_interval"),
         non_negative=("pretrain_updates", "min_env_steps", "weight_decay", "alpha", "pretrain_alpha",
@@ -286,11 +310,16 @@ def validate_args(args: Args) -> None:
     )  # fmt: skip
     if not 0 <= args.dropout < 1:
         raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
+    if args.eval_stochastic and args.mode == "odt_td3" and args.exploration_noise == 0:
+        raise UserError(
+            "--eval-stochastic scores ODT+TD3's exploration noise; with --exploration-noise 0 there is none"
+        )
     if args.pretrained_path is not None:  # the checkpoint decides these: one set otherwise is an error, not ignored
         check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=FROM_CHECKPOINT)
 
 
-# ALGO LOGIC: the pieces of ODT / ODT+TD3, as plain functions
+# ALGO LOGIC: the pieces of ODT / ODT+TD3 as plain functions, in the algorithm's order: pretraining (data, networks),
+# online rollouts, the replay, the updates, the evaluation
 
 
 def critic_uses_layer_norm(env_id: str) -> bool:
@@ -310,34 +339,6 @@ def reward_transform(rewards: np.ndarray, env_id: str) -> np.ndarray:
     return transform_reward(get_spec(env_id).family, np.asarray(rewards, np.float32))  # float32, as their data
 
 
-def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
-    """Hindsight return relabeling (ODT; kept by ODT+TD3): the RTG tokens become the achieved return-to-go.
-
-    A rollout conditions on g_online minus the rewards received so far (``rollout_rtg``); for
-    training, every step's RTG token is replaced by rtg_scale * sum of the rewards that actually
-    followed it. Paper section 3.1: this breaks the importance ratio pi(a|s,g_actual)/pi_old(a|s,g_online)
-    that GRPO/PPO rely on, which is why GRPO-DT and PPO-DT drop it. ODT and ODT+TD3 have no ratio (a
-    supervised loss, plus a critic that ignores the RTG), so they keep it, as their code does.
-    """
-    trajectory["rtg"] = returns_to_go(trajectory["rewards"], rtg_scale)
-    return trajectory
-
-
-def seed_replay(trajectories: list[dict], replay_size: int) -> list[dict]:
-    """ODT: the replay starts with the ``replay_size`` highest-return offline trajectories, ascending by return.
-
-    The list is a FIFO (``push_fifo``): the oldest, here the worst offline trajectories, leave first.
-    """
-    returns = np.array([float(np.sum(t["rewards"])) for t in trajectories])
-    order = np.argsort(returns, kind="stable")[-replay_size:]
-    return [trajectories[i] for i in order]
-
-
-def push_fifo(replay: list[dict], new: list[dict], replay_size: int) -> list[dict]:
-    """Append new trajectories and keep the newest ``replay_size``."""
-    return (replay + new)[-replay_size:]
-
-
 def with_next_observations(trajectory: dict) -> dict:
     """Give a trajectory ``next_observations`` if its file has none: obs[t+1], and obs[T-1] for the last step.
 
@@ -350,145 +351,63 @@ def with_next_observations(trajectory: dict) -> dict:
     return trajectory
 
 
-def flatten_replay(trajectories: list[dict], state_mean, state_std) -> dict:
-    """Concatenate trajectories once per iteration into flat arrays (as SegmentBatcher does), plus what TD3 needs.
+@dataclass
+class Nets:
+    """What trains, with its optimisers: the DT (both modes) and ODT+TD3's critic side (None in ODT mode)."""
 
-    Every trajectory carries transformed ``rewards`` (``reward_transform``) and ``rtg`` built from them
-    (offline: from its rewards; online: hindsight-relabeled).
-    """
-    cat = np.concatenate
-    lengths = np.array([len(t["rewards"]) for t in trajectories])
-    rewards = cat([t["rewards"] for t in trajectories]).astype(np.float32)
-    return {
-        "lengths": lengths,
-        "offsets": cat([[0], np.cumsum(lengths)[:-1]]),
-        "states": ((cat([t["observations"] for t in trajectories]) - state_mean) / state_std).astype(np.float32),
-        "next_states": ((cat([t["next_observations"] for t in trajectories]) - state_mean) / state_std).astype(
-            np.float32
-        ),
-        "actions": cat([t["actions"] for t in trajectories]).astype(np.float32),
-        "rtg": cat([t["rtg"] for t in trajectories]).astype(np.float32),
-        "rewards": rewards,  # transformed: the RTG tokens and the critic's targets are built from these
-        "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
-        "timesteps": cat([np.arange(n) for n in lengths]),
-    }
+    model: DecisionTransformer
+    optimizer: torch.optim.Optimizer  # LAMB; Adam on biases and LayerNorm
+    scheduler: torch.optim.lr_scheduler.LambdaLR  # ODT's linear warmup over actor updates
+    temperature_optimizer: torch.optim.Optimizer
+    critic: Optional[TwinCritic] = None
+    critic_target: Optional[TwinCritic] = None
+    target_model: Optional[DecisionTransformer] = None  # the Polyak copy of the DT: TD3's target policy
+    critic_optimizer: Optional[torch.optim.Optimizer] = None
 
 
-def shifted_window(batch: dict, rtg_scale: float) -> dict:
-    """The context window one step later: position t of the result holds step t+1 of the batch's window.
-
-    ODT+TD3's target action for the transition at position t is the target DT's prediction at the
-    newest step of the window that ends one step later, so one forward over this shifted window
-    gives the next action of every position at once. Positions 0..K-2 move left by one; the new
-    last position is the next step of the newest one: its next observation, the RTG token minus
-    rtg_scale * reward (exact for relabeled RTGs), and a zero action token, which the prediction at
-    that state token cannot see (causal mask).
-    """
-    m = batch["mask"]
-    return {
-        "states": torch.cat([batch["states"][:, 1:], batch["next_states"][:, -1:]], 1),  # [B, K, obs]
-        "actions": torch.cat([batch["actions"][:, 1:], torch.zeros_like(batch["actions"][:, -1:])], 1),
-        "rtg": torch.cat([batch["rtg"][:, 1:], batch["rtg"][:, -1:] - rtg_scale * batch["rewards"][:, -1:, None]], 1),
-        "timesteps": torch.cat([batch["timesteps"][:, 1:], batch["timesteps"][:, -1:] + 1], 1),
-        "mask": torch.cat([m[:, 1:], torch.ones_like(m[:, -1:])], 1),
-    }
+def build_nets(model, args: Args, obs_dim: int, act_dim: int, device) -> Nets:
+    """The DT's optimisers (at the pretraining's rate), and in ODT+TD3 mode the critic, its target, the target DT."""
+    optimizer = build_optimizer(model, args.pretrain_learning_rate, args.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))
+    nets = Nets(model, optimizer, scheduler, torch.optim.Adam([model.log_temperature], lr=args.temperature_lr))
+    if args.mode == "odt_td3":
+        nets.critic = TwinCritic(obs_dim, act_dim, args.critic_hidden, critic_uses_layer_norm(args.env_id)).to(device)
+        nets.critic_target = copy.deepcopy(nets.critic).requires_grad_(False)
+        nets.target_model = copy.deepcopy(model).requires_grad_(False).eval()
+        nets.critic_optimizer = torch.optim.AdamW(nets.critic.parameters(), lr=args.critic_lr,
+                                                  weight_decay=args.critic_weight_decay)  # fmt: skip
+    return nets
 
 
-def odt_td3_actor_loss(critic, states, pred_actions, target_actions, mask, alpha: float):
-    """ODT+TD3's actor loss: MSE(a_hat, a) + alpha * (-Q1(s, a_hat)), both over every real position.
+def nets_state(nets: Nets) -> dict:
+    """The checkpoint's entries for ``nets`` beside the DT's weights (the critic side's are None in ODT mode)."""
 
-    states [B, K, obs], pred_actions / target_actions [B, K, act], mask [B, K]. The MSE is the
-    mean over real positions and action dimensions (DT's convention). Returns (loss, mse, q1 mean).
-    """
-    mse = masked_mean(((pred_actions - target_actions) ** 2).mean(-1), mask)
-    if alpha == 0.0:
-        return mse, mse, torch.zeros(())
-    q1 = masked_mean(critic(states, pred_actions)[0], mask)
-    return mse - alpha * q1, mse, q1
+    def state(x):
+        return None if x is None else x.state_dict()
 
-
-def optimizer_params(optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
-    """The parameters an optimizer updates: the ones its gradient-norm clip covers (not the temperature)."""
-    return [p for group in optimizer.param_groups for p in group["params"]]
+    return {"optimizer": nets.optimizer.state_dict(), "scheduler": nets.scheduler.state_dict(),
+            "temperature_optimizer": nets.temperature_optimizer.state_dict(), "critic_state": state(nets.critic),
+            "critic_target_state": state(nets.critic_target), "target_model_state": state(nets.target_model),
+            "critic_optimizer": state(nets.critic_optimizer)}  # fmt: skip
 
 
-def critic_step(critic, critic_target, critic_optimizer, target_model, batch: dict, rtg_scale: float, gamma: float,
-                policy_noise: float, noise_clip: float, noise: Optional[torch.Tensor] = None,
-                where: str = "a critic step") -> dict:  # fmt: skip
-    """One TD3 critic update on a batch of context windows (their trainer.py ``critic_step_stochastic_TD3``).
-
-    Every real position t of the window is a transition (s_t, a_t, r_t, d_t, s_{t+1}); its target action
-    is the target DT's prediction at position t of the window shifted one step (``shifted_window``), and
-    y_t = r_t + gamma (1 - d_t) min(Q1', Q2')(s_{t+1}, smoothed a'). Loss: mean over real positions of
-    (Q1 - y)^2 + (Q2 - y)^2. ``noise`` (standard normal, shaped like the actions) is drawn when not given.
-    Returns the loss, mean Q1, and the targets y [B, K] (for tests and logging).
-    """
-    mask = batch["mask"]  # [B, K] True on real steps
-    with torch.no_grad():
-        nxt = shifted_window(batch, rtg_scale)
-        next_actions = target_model(nxt["states"], nxt["actions"], nxt["rtg"], nxt["timesteps"], nxt["mask"])
-        if noise is None:
-            noise = torch.randn_like(next_actions)
-        y = td3_target(critic_target, nxt["states"], next_actions, batch["rewards"], batch["terminals"], gamma,
-                       policy_noise, noise_clip, noise)  # [B, K]  # fmt: skip
-    q1, q2 = critic(batch["states"], batch["actions"])  # [B, K] each
-    loss = masked_mean((q1 - y) ** 2 + (q2 - y) ** 2, mask)
-    critic_optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    check_finite(where, critic_loss=loss)  # before the step: a NaN never reaches the weights
-    critic_optimizer.step()
-    return {"critic_loss": loss.item(), "q1": float(masked_mean(q1.detach(), mask)), "y": y}
+def load_nets(nets: Nets, ck: dict, args: Args) -> None:
+    """Restore ``nets`` from a checkpoint, with this run's learning rates, not the saved ones."""
+    nets.model.load_state_dict(ck["model_state"])
+    nets.optimizer.load_state_dict(ck["optimizer"])
+    nets.scheduler.load_state_dict(ck["scheduler"])
+    nets.temperature_optimizer.load_state_dict(ck["temperature_optimizer"])
+    if nets.critic is not None:
+        nets.critic.load_state_dict(ck["critic_state"])
+        nets.critic_target.load_state_dict(ck["critic_target_state"])
+        nets.target_model.load_state_dict(ck["target_model_state"])
+        nets.critic_optimizer.load_state_dict(ck["critic_optimizer"])
+        apply_learning_rate(nets.critic_optimizer, args.critic_lr)
+    apply_learning_rate(nets.optimizer, args.learning_rate, nets.scheduler)
+    apply_learning_rate(nets.temperature_optimizer, args.temperature_lr)
 
 
-def td3_actor_step(model, critic, optimizer, scheduler, batch: dict, alpha: float, grad_clip: float,
-                   where: str = "an actor step") -> dict:  # fmt: skip
-    """One ODT+TD3 actor update: MSE(a_hat, a) + alpha * (-Q1(s, a_hat)) (their ``train_step_stochastic``).
-
-    Only the DT moves: the critic is frozen during this backward. The gradient-norm clip covers the
-    optimizer's parameters. Returns the loss, the MSE and the mean Q1(s, a_hat).
-    """
-    mask = batch["mask"]
-    pred = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)  # [B, K, act]
-    critic.requires_grad_(False)
-    loss, mse, q1 = odt_td3_actor_loss(critic, batch["states"], pred, batch["actions"], mask, alpha)
-    critic.requires_grad_(True)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(optimizer_params(optimizer), grad_clip)
-    check_finite(where, actor_loss=loss, grad_norm=grad_norm)
-    optimizer.step()
-    scheduler.step()
-    return {"actor_loss": loss.item(), "mse": mse.item(), "q1_actor": float(q1.detach())}
-
-
-def odt_actor_step(model, optimizer, scheduler, temperature_optimizer, batch: dict, target_entropy: float,
-                   grad_clip: float, where: str = "an actor step") -> dict:  # fmt: skip
-    """One ODT update: -(log-likelihood + temperature.detach() * H), then the temperature's dual step.
-
-    ODT's loss (Zheng et al. 2022): mean log-likelihood of the replay actions over real positions and a
-    1-sample entropy estimate. The dual step raises the temperature while H < target_entropy and lowers it
-    while H > target_entropy. The policy's gradient-norm clip covers the optimizer's parameters only; the
-    temperature's gradient is cleared after its own step, so no stale value enters the next clip.
-    """
-    mask = batch["mask"]
-    mu, log_std = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)
-    log_likelihood = masked_mean(tanh_gaussian_log_prob(mu, log_std, batch["actions"]), mask)
-    entropy = masked_mean(tanh_gaussian_entropy(mu, log_std), mask)
-    temperature = model.temperature
-    loss = -(log_likelihood + temperature.detach() * entropy)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(optimizer_params(optimizer), grad_clip)
-    check_finite(where, actor_loss=loss, grad_norm=grad_norm)
-    optimizer.step()
-    scheduler.step()
-    temperature_loss = temperature * (entropy - target_entropy).detach()
-    temperature_optimizer.zero_grad(set_to_none=True)
-    temperature_loss.backward()
-    temperature_optimizer.step()
-    temperature_optimizer.zero_grad(set_to_none=True)
-    return {"actor_loss": loss.item(), "nll": -log_likelihood.item(), "entropy": entropy.item(),
-            "temperature": temperature.item()}  # fmt: skip
+# ALGO LOGIC: online rollouts (their main.py online_tuning, evaluation.py vec_evaluate_episode_rtg)
 
 
 @torch.no_grad()
@@ -546,6 +465,272 @@ def collect_trajectories(model, env_id, n, seed, target_rtg, context, state_mean
     return trajectories, steps
 
 
+def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
+    """Hindsight return relabeling (ODT; kept by ODT+TD3): the RTG tokens become the achieved return-to-go.
+
+    A rollout conditions on g_online minus the rewards received so far (``rollout_rtg``); for
+    training, every step's RTG token is replaced by rtg_scale * sum of the rewards that actually
+    followed it. Paper section 3.1: this breaks the importance ratio pi(a|s,g_actual)/pi_old(a|s,g_online)
+    that GRPO/PPO rely on, which is why GRPO-DT and PPO-DT drop it. ODT and ODT+TD3 have no ratio (a
+    supervised loss, plus a critic that ignores the RTG), so they keep it, as their code does.
+    """
+    trajectory["rtg"] = returns_to_go(trajectory["rewards"], rtg_scale)
+    return trajectory
+
+
+def collect_iteration(model, args: Args, state_mean, state_std, device, rng, n_episodes: int) -> tuple[list, int]:
+    """One iteration's exploration: rounds of ``rollout_envs`` trajectories at online_rtg until at least
+    ``min_env_steps`` new steps, at least one round (their main.py online_tuning: ``while True``, rollouts, ``if
+    tot_len >= minimum_sapairs_per_iter: break``). A round's reset seeds continue from the episodes so far.
+    Returns (the trajectories, their steps)."""
+    new_trajs, steps = [], 0
+    while steps == 0 or steps < args.min_env_steps:
+        seed = args.seed * ROLLOUT_SEED_STRIDE + n_episodes + len(new_trajs)
+        trajs, s = collect_trajectories(model, args.env_id, args.rollout_envs, seed, args.online_rtg, args.eval_context,
+                                        state_mean, state_std, args.rtg_scale, device, args.exploration_noise,
+                                        rng)  # fmt: skip
+        new_trajs += trajs
+        steps += s
+    return new_trajs, steps
+
+
+# ALGO LOGIC: the replay (ODT's ReplayBuffer: trajectories, FIFO)
+
+
+def seed_replay(trajectories: list[dict], replay_size: int) -> list[dict]:
+    """ODT: the replay starts with the ``replay_size`` highest-return offline trajectories, ascending by return.
+
+    The list is a FIFO (``push_fifo``): the oldest, here the worst offline trajectories, leave first.
+    """
+    returns = np.array([float(np.sum(t["rewards"])) for t in trajectories])
+    order = np.argsort(returns, kind="stable")[-replay_size:]
+    return [trajectories[i] for i in order]
+
+
+def push_fifo(replay: list[dict], new: list[dict], replay_size: int) -> list[dict]:
+    """Append new trajectories and keep the newest ``replay_size``."""
+    return (replay + new)[-replay_size:]
+
+
+def flatten_replay(trajectories: list[dict], state_mean, state_std) -> dict:
+    """Concatenate trajectories once per iteration into flat arrays (as SegmentBatcher does), plus what TD3 needs.
+
+    Every trajectory carries transformed ``rewards`` (``reward_transform``) and ``rtg`` built from them
+    (offline: from its rewards; online: hindsight-relabeled).
+    """
+    cat = np.concatenate
+    lengths = np.array([len(t["rewards"]) for t in trajectories])
+    rewards = cat([t["rewards"] for t in trajectories]).astype(np.float32)
+    return {
+        "lengths": lengths,
+        "offsets": cat([[0], np.cumsum(lengths)[:-1]]),
+        "states": ((cat([t["observations"] for t in trajectories]) - state_mean) / state_std).astype(np.float32),
+        "next_states": ((cat([t["next_observations"] for t in trajectories]) - state_mean) / state_std).astype(
+            np.float32
+        ),
+        "actions": cat([t["actions"] for t in trajectories]).astype(np.float32),
+        "rtg": cat([t["rtg"] for t in trajectories]).astype(np.float32),
+        "rewards": rewards,  # transformed: the RTG tokens and the critic's targets are built from these
+        "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
+        "timesteps": cat([np.arange(n) for n in lengths]),
+    }
+
+
+# ALGO LOGIC: the updates (their trainer.py)
+
+
+def shifted_window(batch: dict, rtg_scale: float) -> dict:
+    """The context window one step later: position t of the result holds step t+1 of the batch's window.
+
+    ODT+TD3's target action for the transition at position t is the target DT's prediction at the
+    newest step of the window that ends one step later, so one forward over this shifted window
+    gives the next action of every position at once. Positions 0..K-2 move left by one; the new
+    last position is the next step of the newest one: its next observation, the RTG token minus
+    rtg_scale * reward (exact for relabeled RTGs), and a zero action token, which the prediction at
+    that state token cannot see (causal mask).
+    """
+    m = batch["mask"]
+    return {
+        "states": torch.cat([batch["states"][:, 1:], batch["next_states"][:, -1:]], 1),  # [B, K, obs]
+        "actions": torch.cat([batch["actions"][:, 1:], torch.zeros_like(batch["actions"][:, -1:])], 1),
+        "rtg": torch.cat([batch["rtg"][:, 1:], batch["rtg"][:, -1:] - rtg_scale * batch["rewards"][:, -1:, None]], 1),
+        "timesteps": torch.cat([batch["timesteps"][:, 1:], batch["timesteps"][:, -1:] + 1], 1),
+        "mask": torch.cat([m[:, 1:], torch.ones_like(m[:, -1:])], 1),
+    }
+
+
+def critic_step(critic, critic_target, critic_optimizer, target_model, batch: dict, rtg_scale: float, gamma: float,
+                policy_noise: float, noise_clip: float, noise: Optional[torch.Tensor] = None,
+                where: str = "a critic step") -> dict:  # fmt: skip
+    """One TD3 critic update on a batch of context windows (their trainer.py ``critic_step_stochastic_TD3``).
+
+    Every real position t of the window is a transition (s_t, a_t, r_t, d_t, s_{t+1}); its target action
+    is the target DT's prediction at position t of the window shifted one step (``shifted_window``), and
+    y_t = r_t + gamma (1 - d_t) min(Q1', Q2')(s_{t+1}, smoothed a'). Loss: mean over real positions of
+    (Q1 - y)^2 + (Q2 - y)^2. ``noise`` (standard normal, shaped like the actions) is drawn when not given.
+    Returns the loss, mean Q1, and the targets y [B, K] (for tests and logging).
+    """
+    mask = batch["mask"]  # [B, K] True on real steps
+    with torch.no_grad():
+        nxt = shifted_window(batch, rtg_scale)
+        next_actions = target_model(nxt["states"], nxt["actions"], nxt["rtg"], nxt["timesteps"], nxt["mask"])
+        if noise is None:
+            noise = torch.randn_like(next_actions)
+        y = td3_target(critic_target, nxt["states"], next_actions, batch["rewards"], batch["terminals"], gamma,
+                       policy_noise, noise_clip, noise)  # [B, K]  # fmt: skip
+    q1, q2 = critic(batch["states"], batch["actions"])  # [B, K] each
+    loss = masked_mean((q1 - y) ** 2 + (q2 - y) ** 2, mask)
+    critic_optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    check_finite(where, critic_loss=loss)  # before the step: a NaN never reaches the weights
+    critic_optimizer.step()
+    return {"critic_loss": loss.item(), "q1": float(masked_mean(q1.detach(), mask)), "y": y}
+
+
+def odt_td3_actor_loss(critic, states, pred_actions, target_actions, mask, alpha: float):
+    """ODT+TD3's actor loss: MSE(a_hat, a) + alpha * (-Q1(s, a_hat)), both over every real position.
+
+    states [B, K, obs], pred_actions / target_actions [B, K, act], mask [B, K]. The MSE is the
+    mean over real positions and action dimensions (DT's convention). Returns (loss, mse, q1 mean).
+    """
+    mse = masked_mean(((pred_actions - target_actions) ** 2).mean(-1), mask)
+    if alpha == 0.0:
+        return mse, mse, torch.zeros(())
+    q1 = masked_mean(critic(states, pred_actions)[0], mask)
+    return mse - alpha * q1, mse, q1
+
+
+def optimizer_params(optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
+    """The parameters an optimizer updates: the ones its gradient-norm clip covers (not the temperature)."""
+    return [p for group in optimizer.param_groups for p in group["params"]]
+
+
+def td3_actor_step(model, critic, optimizer, scheduler, batch: dict, alpha: float, grad_clip: float,
+                   where: str = "an actor step") -> dict:  # fmt: skip
+    """One ODT+TD3 actor update: MSE(a_hat, a) + alpha * (-Q1(s, a_hat)) (their ``train_step_stochastic``).
+
+    Only the DT moves: the critic is frozen during this backward. The gradient-norm clip covers the
+    optimizer's parameters. Returns the loss, the MSE and the mean Q1(s, a_hat).
+    """
+    mask = batch["mask"]
+    pred = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)  # [B, K, act]
+    critic.requires_grad_(False)
+    loss, mse, q1 = odt_td3_actor_loss(critic, batch["states"], pred, batch["actions"], mask, alpha)
+    critic.requires_grad_(True)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(optimizer_params(optimizer), grad_clip)
+    check_finite(where, actor_loss=loss, grad_norm=grad_norm)
+    optimizer.step()
+    scheduler.step()
+    return {"actor_loss": loss.item(), "mse": mse.item(), "q1_actor": float(q1.detach())}
+
+
+def odt_actor_step(model, optimizer, scheduler, temperature_optimizer, batch: dict, target_entropy: float,
+                   grad_clip: float, where: str = "an actor step") -> dict:  # fmt: skip
+    """One ODT update: -(log-likelihood + temperature.detach() * H), then the temperature's dual step.
+
+    ODT's loss (Zheng et al. 2022): mean log-likelihood of the replay actions over real positions and a
+    1-sample entropy estimate. The dual step raises the temperature while H < target_entropy and lowers it
+    while H > target_entropy. The policy's gradient-norm clip covers the optimizer's parameters only; the
+    temperature's gradient is cleared after its own step, so no stale value enters the next clip.
+    """
+    mask = batch["mask"]
+    mu, log_std = model(batch["states"], batch["actions"], batch["rtg"], batch["timesteps"], mask)
+    log_likelihood = masked_mean(tanh_gaussian_log_prob(mu, log_std, batch["actions"]), mask)
+    entropy = masked_mean(tanh_gaussian_entropy(mu, log_std), mask)
+    temperature = model.temperature
+    loss = -(log_likelihood + temperature.detach() * entropy)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(optimizer_params(optimizer), grad_clip)
+    check_finite(where, actor_loss=loss, grad_norm=grad_norm)
+    optimizer.step()
+    scheduler.step()
+    temperature_loss = temperature * (entropy - target_entropy).detach()
+    temperature_optimizer.zero_grad(set_to_none=True)
+    temperature_loss.backward()
+    temperature_optimizer.step()
+    temperature_optimizer.zero_grad(set_to_none=True)
+    return {"actor_loss": loss.item(), "nll": -log_likelihood.item(), "entropy": entropy.item(),
+            "temperature": temperature.item()}  # fmt: skip
+
+
+def actor_step_schedule(n_actor: int, interval: int) -> list[bool]:
+    """Which batches of one block of updates also get an actor step (ODT+TD3: a critic step on every batch).
+
+    Their main.py builds ``num_updates_per_online_iter * num_actor_update_interval`` batches per iteration (and per
+    pretraining chunk); trainer.py's train_iteration takes a critic step on each and an actor step on batch i when
+    ``i % actor_update_interval == 0``. ODT (no critic) is interval 1: an actor step on every batch.
+    """
+    return [i % interval == 0 for i in range(n_actor * interval)]
+
+
+def td3_update_block(nets: Nets, flat: dict, n_actor: int, alpha: float, batch_size: int, args: Args, rng, device,
+                     n_updates: int) -> tuple[dict, int]:  # fmt: skip
+    """ODT+TD3's block (their SequenceTrainer.train_iteration): per ``actor_step_schedule`` a critic step on a new
+    batch, and on the scheduled ones an actor step on the same batch, then the Polyak steps of both targets.
+    Returns (the block's mean statistics, the actor-update count after it)."""
+    stats: dict[str, list] = {}
+    nets.model.train()
+    for actor_too in actor_step_schedule(n_actor, args.actor_update_interval):
+        batch = sample_segments(flat, args.context, batch_size, rng, device)
+        out = critic_step(nets.critic, nets.critic_target, nets.critic_optimizer, nets.target_model, batch,
+                          args.rtg_scale, args.gamma, args.policy_noise, args.noise_clip,
+                          where=f"update {n_updates + 1}")  # fmt: skip
+        out.pop("y")
+        if actor_too:
+            out.update(td3_actor_step(nets.model, nets.critic, nets.optimizer, nets.scheduler, batch, alpha,
+                                      args.grad_clip, where=f"update {n_updates + 1}"))  # fmt: skip
+            polyak_update(nets.target_model, nets.model, args.tau)
+            polyak_update(nets.critic_target, nets.critic, args.tau)
+            n_updates += 1
+        for k, v in out.items():
+            stats.setdefault(k, []).append(v)
+    return {f"train/{k}": float(np.mean(v)) for k, v in stats.items()}, n_updates
+
+
+def odt_update_block(nets: Nets, flat: dict, n_actor: int, batch_size: int, args: Args, rng, device, n_updates: int,
+                     target_entropy: float) -> tuple[dict, int]:  # fmt: skip
+    """ODT's block: ``n_actor`` actor steps, each on a new batch. Returns (mean statistics, actor-update count)."""
+    stats: dict[str, list] = {}
+    nets.model.train()
+    for _ in actor_step_schedule(n_actor, 1):
+        batch = sample_segments(flat, args.context, batch_size, rng, device)
+        out = odt_actor_step(nets.model, nets.optimizer, nets.scheduler, nets.temperature_optimizer, batch,
+                             target_entropy, args.grad_clip, where=f"update {n_updates + 1}")  # fmt: skip
+        n_updates += 1
+        for k, v in out.items():
+            stats.setdefault(k, []).append(v)
+    return {f"train/{k}": float(np.mean(v)) for k, v in stats.items()}, n_updates
+
+
+def update_block(nets: Nets, flat: dict, n_actor: int, alpha: float, batch_size: int, args: Args, rng, device,
+                 n_updates: int, target_entropy: float) -> tuple[dict, int]:  # fmt: skip
+    """The mode's block of updates: ODT+TD3's with its critic, or ODT's."""
+    if nets.critic is None:
+        return odt_update_block(nets, flat, n_actor, batch_size, args, rng, device, n_updates, target_entropy)
+    return td3_update_block(nets, flat, n_actor, alpha, batch_size, args, rng, device, n_updates)
+
+
+def pretrain(nets: Nets, offline: list[dict], state_mean, state_std, args: Args, rng, device,
+             target_entropy: float) -> tuple[int, dict]:  # fmt: skip
+    """Offline pretraining (their main.py pretrain, ``update_critic=True``: ODT+TD3's critic trains too): blocks of
+    ``log_every`` actor updates on the offline data, pretrain_alpha as the RL weight. Returns (the actor updates, the
+    last block's statistics as pretrain/*)."""
+    t0, flat, done, pstats = time.time(), flatten_replay(offline, state_mean, state_std), 0, {}
+    while done < args.pretrain_updates:
+        chunk = min(args.log_every, args.pretrain_updates - done)
+        pstats, done = update_block(nets, flat, chunk, args.pretrain_alpha, args.pretrain_batch_size, args, rng,
+                                    device, done, target_entropy)  # fmt: skip
+        print(f"pretrain {done}/{args.pretrain_updates}  " + "  ".join(
+            f"{k[6:]} {v:.4f}" for k, v in pstats.items()) + f"  ({time.time() - t0:.0f}s)")  # fmt: skip
+    return done, {f"pretrain/{k[6:]}": v for k, v in pstats.items()}
+
+
+# ALGO LOGIC: evaluation
+
+
 def evaluate(model, env_id, n_episodes, target_rtg, context, state_mean, state_std, rtg_scale, seed, device):
     """n_episodes in parallel with the mean (stochastic) or plain (deterministic) action; raw (returns, lengths).
 
@@ -569,7 +754,8 @@ if __name__ == "__main__":
         validate_args(args)
         # with --pretrained-path, rtg_scale and the contexts come from the checkpoint (filled later)
         from_checkpoint = (*FROM_CHECKPOINT, "eval_context") if args.pretrained_path is not None else ()
-        prepare_run_dir(args, runtime=("dataset_source", *from_checkpoint))  # refuses to lose a run
+        # a learning rate may change on resume; the pretraining's follows --learning-rate unless set
+        prepare_run_dir(args, may_change=("pretrain_learning_rate",), runtime=("dataset_source", *from_checkpoint))
         spec = get_spec(args.env_id)
         if args.pretrained_path is not None and args.mode != "odt":
             raise DatasetError("--pretrained-path is for --mode odt (ODT+TD3 pretrains its critic here, with the DT)")
@@ -578,22 +764,24 @@ if __name__ == "__main__":
         if args.pretrained_path is not None and spec.domain != "mujoco":
             raise DatasetError(f"--pretrained-path: pretrain_dt.py trains on raw rewards, ODT on {spec.family} on "
                                "transformed ones (reward_transform); pretrain here instead")  # fmt: skip
-        offline, args.dataset_source = load_trajectories(
-            args.env_id, args.dataset_path, args.minari_download, args.generated_steps, args.seed,
+        offline, args.dataset_source = load_trajectories(  # a generated stand-in: the pretraining's seed
+            args.env_id, args.dataset_path, args.minari_download, args.generated_steps,
+            args.seed if args.pretrain_seed is None else args.pretrain_seed,
             download=args.download,
         )  # fmt: skip
     except (DatasetError, UserError) as e:
         sys.exit(f"error: {e}")
 
-    # TRY NOT TO MODIFY: seeding, device, run directory
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    # TRY NOT TO MODIFY: seeding, device, run directory (--pretrain-seed: the networks' initialisation and the
+    # pretraining draw from it, the online phase from --seed, reseeded after the pretraining)
+    first_seed = args.seed if args.pretrain_seed is None else args.pretrain_seed
+    random.seed(first_seed)
+    np.random.seed(first_seed)
+    torch.manual_seed(first_seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(first_seed)
     run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
-    td3 = args.mode == "odt_td3"
 
     # ALGO LOGIC: the DT (deterministic for ODT+TD3, stochastic for ODT), its fixed state statistics, the critic
     pre = None
@@ -601,7 +789,7 @@ if __name__ == "__main__":
         model, pre = load_checkpoint(args.pretrained_path, device)
         if pre["dataset"] != args.env_id or not model.cfg.stochastic:
             sys.exit(f"error: {args.pretrained_path} is not a stochastic DT pretrained on {args.env_id}")
-        if model.cfg.backbone != "dt":  # ODT's hindsight RTG targets assume the DT (issue 11)
+        if model.cfg.backbone != "dt":  # ODT's hindsight RTG targets are the DT's return tokens
             sys.exit(f"error: {args.pretrained_path} holds a {model.cfg.backbone} model; ODT(+TD3) finetunes DTs only")
         if model.cfg.activation != args.activation:
             sys.exit(f"error: {args.pretrained_path} uses {model.cfg.activation}, ODT's GPT-2 uses "
@@ -616,24 +804,16 @@ if __name__ == "__main__":
     else:
         state_mean, state_std = state_mean_std(offline)  # fixed for the rest of the run (ODT)
         cfg = DTConfig(state_dim=spec.obs_dim, act_dim=spec.act_dim, hidden_size=args.hidden_size, n_layer=args.n_layer,
-                       n_head=args.n_head, dropout=args.dropout, max_length=args.context, stochastic=not td3,
-                       max_ep_len=spec.max_episode_steps, init_temperature=args.init_temperature,
-                       activation=args.activation)  # fmt: skip
+                       n_head=args.n_head, dropout=args.dropout, max_length=args.context,
+                       stochastic=args.mode == "odt", max_ep_len=spec.max_episode_steps,
+                       init_temperature=args.init_temperature, activation=args.activation)  # fmt: skip
         model = DecisionTransformer(cfg).to(device)
+    if (problem := check_protocol(args.protocol_context, args.protocol_rtg, args.context)) is not None:
+        sys.exit(f"error: {problem}")
     print("resolved config:", json.dumps(asdict(args)))
     write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
-    optimizer = build_optimizer(model, args.learning_rate, args.weight_decay)  # LAMB; Adam on biases and LayerNorm
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))
-    temperature_optimizer = torch.optim.Adam([model.log_temperature], lr=args.temperature_lr)
+    nets = build_nets(model, args, spec.obs_dim, spec.act_dim, device)
     target_entropy = -float(spec.act_dim)  # ODT: -dim(A)
-    critic = critic_target = target_model = critic_optimizer = None
-    if td3:
-        critic = TwinCritic(spec.obs_dim, spec.act_dim, args.critic_hidden, critic_uses_layer_norm(args.env_id))
-        critic = critic.to(device)
-        critic_target = copy.deepcopy(critic).requires_grad_(False)
-        target_model = copy.deepcopy(model).requires_grad_(False).eval()  # Polyak copy of the DT
-        critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr,
-                                             weight_decay=args.critic_weight_decay)  # fmt: skip
     for t in offline:  # their _load_dataset: transformed rewards; the RTG tokens come from them
         with_next_observations(t)
         t["rewards"] = reward_transform(t["rewards"], args.env_id)
@@ -644,18 +824,7 @@ if __name__ == "__main__":
     # TRY NOT TO MODIFY: resume (replay, critic, targets, optimizers, RNG and counters included)
     start_iter, ck = run.start(rng, device)
     if ck is not None:
-        model.load_state_dict(ck["model_state"])
-        optimizer.load_state_dict(ck["optimizer"])
-        scheduler.load_state_dict(ck["scheduler"])
-        temperature_optimizer.load_state_dict(ck["temperature_optimizer"])
-        if td3:
-            critic.load_state_dict(ck["critic_state"])
-            critic_target.load_state_dict(ck["critic_target_state"])
-            target_model.load_state_dict(ck["target_model_state"])
-            critic_optimizer.load_state_dict(ck["critic_optimizer"])
-            apply_learning_rate(critic_optimizer, args.critic_lr)  # this run's rates, not the saved ones
-        apply_learning_rate(optimizer, args.learning_rate, scheduler)
-        apply_learning_rate(temperature_optimizer, args.temperature_lr)
+        load_nets(nets, ck, args)
         replay = ck["replay"]
         env_steps, n_episodes, n_updates = ck["env_steps"], ck["n_episodes"], ck["n_updates"]
 
@@ -664,72 +833,45 @@ if __name__ == "__main__":
             iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
             eval_rtg=args.eval_rtg, eval_context=args.eval_context, dataset=args.env_id,
             dataset_source=args.dataset_source, mode=args.mode, env_steps=env_steps, n_episodes=n_episodes,
-            n_updates=n_updates, optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
-            temperature_optimizer=temperature_optimizer.state_dict(),
-            critic_state=critic.state_dict() if td3 else None,
-            critic_target_state=critic_target.state_dict() if td3 else None,
-            target_model_state=target_model.state_dict() if td3 else None,
-            critic_optimizer=critic_optimizer.state_dict() if td3 else None, replay=replay,
+            n_updates=n_updates, **nets_state(nets), replay=replay,
         )  # fmt: skip
 
     def run_eval() -> tuple[np.ndarray, np.ndarray]:
-        check_finite(f"update {n_updates}", policy=model, critic=critic if td3 else None)
+        check_finite(f"update {n_updates}", policy=model, critic=nets.critic)
         returns, lengths = evaluate(model, args.env_id, args.eval_episodes, args.eval_rtg, args.eval_context,
                                     state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
                                     device)  # fmt: skip
         check_finite(f"update {n_updates}", eval_return=returns)
         return returns, lengths
 
-    # ALGO LOGIC: one block of updates (their SequenceTrainer.train_iteration): ODT+TD3 does n_actor *
-    # actor_update_interval critic steps, each on a new batch, and an actor step on the batch of every
-    # interval-th one (i % interval == 0), followed by the Polyak updates of both targets; ODT does n_actor actor steps.
-    def train_steps(flat: dict, n_actor: int, alpha: float) -> dict:
-        global n_updates
-        stats: dict[str, list] = {}
-        model.train()
-        interval = args.actor_update_interval if td3 else 1
-        for i in range(n_actor * interval):
-            batch = sample_segments(flat, args.context, args.batch_size, rng, device)
-            out = {}
-            if td3:
-                out.update(critic_step(critic, critic_target, critic_optimizer, target_model, batch, args.rtg_scale,
-                                       args.gamma, args.policy_noise, args.noise_clip,
-                                       where=f"update {n_updates + 1}"))  # fmt: skip
-                out.pop("y")
-            if i % interval == 0:
-                if td3:
-                    out.update(td3_actor_step(model, critic, optimizer, scheduler, batch, alpha, args.grad_clip,
-                                              where=f"update {n_updates + 1}"))  # fmt: skip
-                    polyak_update(target_model, model, args.tau)
-                    polyak_update(critic_target, critic, args.tau)
-                else:
-                    out.update(odt_actor_step(model, optimizer, scheduler, temperature_optimizer, batch,
-                                              target_entropy, args.grad_clip,
-                                              where=f"update {n_updates + 1}"))  # fmt: skip
-                n_updates += 1
-            for k, v in out.items():
-                stats.setdefault(k, []).append(v)
-        return {f"train/{k}": float(np.mean(v)) for k, v in stats.items()}
+    def protocol(iteration: int) -> dict:  # the study's common protocol, the sampled policy: no training RNG drawn
+        return protocol_evaluations(
+            model, args.env_id, spec.normalized_score, args.eval_episodes, args.seed + EVAL_SEED_OFFSET, iteration,
+            state_mean, state_std, args.rtg_scale, device, args.protocol_context, args.protocol_rtg,
+            (args.eval_context, args.online_rtg) if args.eval_stochastic else None,
+            args.exploration_noise if args.mode == "odt_td3" else None,
+            reward_fn=lambda r: reward_transform(r, args.env_id),  # the RTG tokens drop by transformed rewards
+        )  # fmt: skip
 
     # ALGO LOGIC: offline pretraining (ODT+TD3: the critic too), unless resuming or given a pretrain_dt.py checkpoint
     if ck is None:
-        t0 = time.time()
+        t0, pstats = time.time(), {}
         if args.pretrained_path is None:
-            flat = flatten_replay(offline, state_mean, state_std)
-            done = 0
-            while done < args.pretrain_updates:  # their pretrain(): the critic trains too (update_critic=True)
-                chunk = min(args.log_every, args.pretrain_updates - done)
-                pstats = train_steps(flat, chunk, args.pretrain_alpha)
-                done += chunk
-                print(f"pretrain {done}/{args.pretrain_updates}  " + "  ".join(
-                    f"{k[6:]} {v:.4f}" for k, v in pstats.items()) + f"  ({time.time() - t0:.0f}s)")  # fmt: skip
-            del flat
+            n_updates, pstats = pretrain(nets, offline, state_mean, state_std, args, rng, device, target_entropy)
+        if args.pretrain_seed is not None:  # the online phase draws from --seed (rng in place: run saves its state)
+            random.seed(args.seed)
+            np.random.seed(args.seed)
+            torch.manual_seed(args.seed)
+            rng.bit_generator.state = np.random.default_rng(args.seed).bit_generator.state
+        if args.pretrain_learning_rate != args.learning_rate:
+            apply_learning_rate(nets.optimizer, args.learning_rate, nets.scheduler)  # the online rate from here on
         returns, lengths = run_eval()
         score = spec.normalized_score(returns)
         print(f"pretrained policy: normalized score {score.mean():.2f}, return {returns.mean():.1f}")
         run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
                  "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
-                 "eval/length": float(lengths.mean()), "time/pretrain": time.time() - t0})  # fmt: skip
+                 "eval/length": float(lengths.mean()), "time/pretrain": time.time() - t0, **pstats,
+                 **protocol(0)})  # fmt: skip
         save(0)
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -737,15 +879,8 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: exploration rollouts at online_rtg, rounds until at least min_env_steps new steps
         t0 = time.time()
-        new_trajs, steps = [], 0
-        while steps == 0 or steps < args.min_env_steps:
-            seed = args.seed * ROLLOUT_SEED_STRIDE + n_episodes
-            trajs, s = collect_trajectories(model, args.env_id, args.rollout_envs, seed, args.online_rtg,
-                                            args.eval_context, state_mean, state_std, args.rtg_scale, device,
-                                            args.exploration_noise, rng)  # fmt: skip
-            new_trajs += trajs
-            steps += s
-            n_episodes += len(trajs)
+        new_trajs, steps = collect_iteration(model, args, state_mean, state_std, device, rng, n_episodes)
+        n_episodes += len(new_trajs)
         # Hindsight return relabeling (ODT; ODT+TD3 keeps it), the step paper section 3.1 removes for GRPO/PPO
         new_trajs = [hindsight_relabel(t, args.rtg_scale) for t in new_trajs]
         replay = push_fifo(replay, new_trajs, args.replay_size)
@@ -755,7 +890,8 @@ if __name__ == "__main__":
         # ALGO LOGIC: updates on length-proportional samples of the replay
         t0 = time.time()
         flat = flatten_replay(replay, state_mean, state_std)
-        stats = train_steps(flat, args.actor_steps, args.alpha)
+        stats, n_updates = update_block(nets, flat, args.actor_steps, args.alpha, args.batch_size, args, rng, device,
+                                        n_updates, target_entropy)  # fmt: skip
         check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # before any save
         times["updates"] = time.time() - t0
 
@@ -771,7 +907,8 @@ if __name__ == "__main__":
             times["eval"] = time.time() - t0
             score = spec.normalized_score(returns)
             row.update({"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
-                        "eval/return": float(returns.mean()), "eval/length": float(lengths.mean())})  # fmt: skip
+                        "eval/return": float(returns.mean()), "eval/length": float(lengths.mean()),
+                        **protocol(iteration)})  # fmt: skip
         row.update({f"time/{k}": v for k, v in times.items()})
         run.log(row)
         print(

@@ -480,3 +480,144 @@ def test_odt_mode_finetunes_a_pretrain_dt_checkpoint(tiny_checkpoint, tmp_path, 
     assert ck["model_config"]["hidden_size"] == 16 and ck["mode"] == "odt"
     before = torch.load(path, weights_only=False)["model_state"]["action_head.weight"]
     assert not torch.equal(before, ck["model_state"]["action_head.weight"])
+
+
+# ---- the update schedule and the rollout rounds (Yan et al.'s main.py online_tuning, trainer.py train_iteration) ----
+
+
+def test_actor_step_schedule_is_one_actor_step_every_interval_critic_steps():
+    # main.py: num_updates_per_online_iter * num_actor_update_interval batches; trainer.py: actor step when i % k == 0
+    assert odt_td3.actor_step_schedule(3, 2) == [True, False, True, False, True, False]
+    assert odt_td3.actor_step_schedule(2, 3) == [True, False, False, True, False, False]
+    assert odt_td3.actor_step_schedule(4, 1) == [True] * 4  # Adroit, AntMaze; and ODT's block
+
+
+def test_rollout_rounds_until_min_env_steps_with_consecutive_seeds():
+    torch.manual_seed(0)
+    model = DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=2,
+                                         stochastic=False))  # fmt: skip
+    mean, std = np.zeros(11, np.float32), np.ones(11, np.float32)
+    args = odt_td3.resolve(odt_td3.Args(env_id="hopper-random-v2", eval_context=2, rollout_envs=1, min_env_steps=60))
+    trajs, steps = odt_td3.collect_iteration(model, args, mean, std, "cpu", np.random.default_rng(0), 5)
+    lengths = [len(t["rewards"]) for t in trajs]
+    assert steps == sum(lengths) >= 60 > steps - lengths[-1]  # the round that crosses min_env_steps is the last
+    assert len(trajs) >= 2
+    # round r resets at seed * stride + the episodes before this iteration + r: a lone call gives the first episode
+    seed = args.seed * odt_td3.ROLLOUT_SEED_STRIDE + 5
+    first, _ = odt_td3.collect_trajectories(model, "hopper-random-v2", 1, seed, args.online_rtg, 2, mean, std,
+                                            args.rtg_scale, "cpu", args.exploration_noise,
+                                            np.random.default_rng(0))  # fmt: skip
+    np.testing.assert_array_equal(first[0]["observations"], trajs[0]["observations"])
+    args.min_env_steps = 0  # one round whatever the minimum
+    trajs, steps = odt_td3.collect_iteration(model, args, mean, std, "cpu", np.random.default_rng(0), 0)
+    assert len(trajs) == 1 and steps == len(trajs[0]["rewards"])
+
+
+def update_counts(run_dir):
+    """(actor updates, scheduler steps, critic optimiser steps or None) of a run's final checkpoint."""
+    ck = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    critic_steps = None
+    if ck["critic_optimizer"] is not None:
+        critic_steps = {int(s["step"]) for s in ck["critic_optimizer"]["state"].values()}
+    return ck["n_updates"], ck["scheduler"]["last_epoch"], critic_steps
+
+
+# ---- the study's protocol flags: extra evaluations that draw no training randomness ----------------------------
+
+
+def test_protocol_flags_change_no_training_value_and_match_the_native_score(tmp_path, cache):
+    plain, _ = run_script(["--iterations", "2"], tmp_path / "plain", cache)
+    # C, G = the native context (5 capped at K 5) and target (3600: on hopper the transform is the identity)
+    flags = ["--protocol-context", "5", "--protocol-rtg", "3600", "--eval-stochastic"]
+    flagged, _ = run_script(["--iterations", "2", *flags], tmp_path / "flagged", cache)
+    assert len(plain) == len(flagged) == 3
+    for a, b in zip(plain, flagged):
+        assert {k: v for k, v in a.items() if not k.startswith("time/")} == {
+            k: v for k, v in b.items() if k in a and not k.startswith("time/")
+        }
+        assert b["eval/protocol_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-6)
+        assert b["eval/protocol_length"] == b["eval/length"]
+        assert np.isfinite(b["eval/stochastic_score"]) and np.isfinite(b["eval/stochastic_entropy"])
+    a = torch.load(tmp_path / "plain" / "checkpoint.pt", weights_only=False)
+    b = torch.load(tmp_path / "flagged" / "checkpoint.pt", weights_only=False)
+    for key in (
+        "model_state",
+        "optimizer",
+        "scheduler",
+        "critic_state",
+        "critic_target_state",
+        "target_model_state",
+        "critic_optimizer",
+        "numpy_rng",
+        "torch_rng",
+        "replay",
+        "n_updates",
+        "env_steps",
+    ):
+        helpers.assert_same(a[key], b[key], key)
+    # the schedule: 4 pretraining + 2 x 2 online actor updates, 2 critic steps per actor step on hopper
+    assert update_counts(tmp_path / "plain") == (8, 8, {16})
+    # a protocol context above the model's K is one line
+    bad = helpers.run_script(
+        "odt_td3.py",
+        [
+            *TINY,
+            "--run-dir",
+            str(tmp_path / "bad"),
+            "--iterations",
+            "1",
+            "--protocol-context",
+            "6",
+            "--protocol-rtg",
+            "3600",
+        ],
+        script_env(cache),
+    )
+    assert "--protocol-context 6" in helpers.one_line_error(bad)
+
+
+@pytest.mark.parametrize("stochastic", [False, True])
+def test_one_protocol_evaluation_leaves_every_training_rng_and_mode_alone(stochastic):
+    from common.evaluation import protocol_evaluations
+
+    torch.manual_seed(0)
+    model = DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.1, max_length=2,
+                                         stochastic=stochastic)).train()  # fmt: skip
+    rng = np.random.default_rng(3)
+    torch_state, np_state, rng_state = torch.get_rng_state(), np.random.get_state()[1].copy(), rng.bit_generator.state
+    out = protocol_evaluations(model, "hopper-random-v2", lambda r: r / 10, 2, 10_001, 1, np.zeros(11, np.float32),
+                               np.ones(11, np.float32), 1e-3, "cpu", 2, 3600.0, (2, 7200.0), 0.1,
+                               reward_fn=lambda r: odt_td3.reward_transform(r, "hopper-random-v2"))  # fmt: skip
+    assert {"eval/protocol_score", "eval/stochastic_score", "eval/stochastic_entropy"} <= set(out)
+    assert torch.equal(torch.get_rng_state(), torch_state) and np.array_equal(np.random.get_state()[1], np_state)
+    assert rng.bit_generator.state == rng_state and model.training
+    again = protocol_evaluations(model, "hopper-random-v2", lambda r: r / 10, 2, 10_001, 1, np.zeros(11, np.float32),
+                                 np.ones(11, np.float32), 1e-3, "cpu", 2, 3600.0, (2, 7200.0), 0.1,
+                                 reward_fn=lambda r: odt_td3.reward_transform(r, "hopper-random-v2"))  # fmt: skip
+    assert again["eval/stochastic_score"] == out["eval/stochastic_score"]  # its own generator, seeded by iteration
+
+
+# ---- ODT+TD3's pretraining apart from its online phase: one pretraining for several finetuning seeds ---------------
+
+
+def test_pretrain_seed_gives_every_finetuning_seed_one_bitwise_pretraining(tmp_path, cache):
+    recipe = ["--iterations", "1", "--pretrain-learning-rate", "2e-3", "--pretrain-batch-size", "4"]
+    a, _ = run_script([*recipe, "--seed", "1", "--pretrain-seed", "5"], tmp_path / "a", cache)
+    b, _ = run_script([*recipe, "--seed", "2", "--pretrain-seed", "5"], tmp_path / "b", cache)
+    c, _ = run_script([*recipe, "--seed", "5"], tmp_path / "c", cache)  # one stream from seed 5, as before
+    pre = sorted(k for k in a[0] if k.startswith("pretrain/"))
+    assert {"pretrain/critic_loss", "pretrain/mse", "pretrain/actor_loss"} <= set(pre)
+    assert [a[0][k] for k in pre] == [b[0][k] for k in pre] == [c[0][k] for k in pre]
+    # the online phase draws from --seed: the two finetuning seeds part there
+    assert a[1]["train/critic_loss"] != b[1]["train/critic_loss"]
+    assert a[1]["rollout/return"] != b[1]["rollout/return"]
+    # the pretraining's learning rate gives way to the online one (1e-4 on hopper) at the warmup's factor: 6 of 10
+    ck = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    assert ck["scheduler"]["last_epoch"] == 6
+    assert ck["optimizer"]["param_groups"][0]["lr"] == pytest.approx(1e-4 * 7 / 10)
+    refused = helpers.run_script(
+        "odt_td3.py",
+        [*TINY, "--run-dir", str(tmp_path / "r"), "--mode", "odt", "--pretrained-path", "x.pt", "--pretrain-seed", "3"],
+        script_env(cache),
+    )
+    assert "--pretrain-seed" in helpers.one_line_error(refused)
