@@ -259,6 +259,7 @@ def build_plan(
         data_flags = sc.datasets.get(dataset, ()) if (sc.datasets and m.script in DATA_SCRIPTS) else ()
         argv = merge_flags(
             sc.flags.get(m.script, ()),
+            sc.flags.get(method, ()),  # the scale's flags for this method alone (after its script's)
             data_flags,
             m.flags,
             ["--env-id", dataset, "--seed", str(seed), "--run-dir", run_dir],

@@ -82,8 +82,8 @@ METHODS: dict[str, Method] = {
     "grpo_dt_leval10": Method("grpo_dt.py", ("--l-eval", "10"), "L_eval = 10", "dt"),
 }
 
-# Flags a registered command needs that its script does not have yet (the cpu-paper scale's, filled in where that
-# scale is defined below): such a run waits, listed by the dry run and not started, until the flag is in the tree.
+# Flags a registered command needs that its script does not have yet, as {(script, flag): what it is}: such a run
+# waits, listed by the dry run and not started, until the flag is in the tree. Empty now: every flag exists.
 PENDING: dict[tuple[str, str], str] = {}
 
 
@@ -238,7 +238,8 @@ class Scale:
     seeds: int
     """how many finetuning seeds (from first_seed) unless --seeds says otherwise"""
     flags: dict = field(default_factory=dict)
-    """script -> flags added to each of its runs (a method's own flags win)"""
+    """script -> flags added to each of its runs; method -> flags added to that method's runs after its script's
+    (a method's own flags win over both)"""
     datasets: Optional[dict] = None
     """the datasets this scale can run -> flags that point the data scripts at their data (None: all)"""
     substitutes: dict = field(default_factory=dict)
@@ -351,10 +352,11 @@ MAIN_JOB_DATASET = "hopper-random-v2"
 # paper's 512 x 4 makes 0.1 updates/s on this CPU), batch 64, LAMB lr 1e-3 with a warmup fixed at 500 updates
 # (10% of ODT's 5000 hopper updates), for PAPER_PRETRAIN_UPDATES updates: read off the curve measured by
 # benchmarks/pretrain_curve.py, whose checkpoint at k updates is bitwise this pretraining at k updates.
-# PROVISIONAL: ODT's hopper length. The curve reached only 2000 updates when this scale was written (SAC data: DT
-# 13.6-18.5 at 1000, 28.5-37.1 at 2000, still rising; BC 27.1 at equal updates and samples); it must be continued
-# until no context's best score rises by more than 2 points over 3 checkpoints (and the DT matches BC), and this
-# constant set to that length (at most 15000), before the first run of this scale.
+# Settled on the SAC data's curve (seed 100, docs/pretrain_dt.md "Pretraining curve"): best mean-action score over
+# contexts 1/5/20 and targets 1800/3600/7200 18.5 at 1000 updates, 37.1 at 2000, 31.4 at 3000, 30.6 at 4000, 30.8 at
+# 5000, where the curve's rule stopped it (no context's best rose by more than 2 points over 3 checkpoints); at 5000
+# the DT (29.4-30.8 at every context) is above MLP behaviour cloning at equal updates (25.0 at batch 64, 15.7 at
+# 256; BC's own scores range 15-57 between checkpoints). 5000 is also ODT's hopper length.
 PAPER_PRETRAIN_UPDATES = "5000"
 PAPER_PRETRAIN_SEED = 100
 PAPER_SEEDS = (101, 102, 103)  # the finetuning seeds; the cpu study used 1-3, its probes 11 (none here)
@@ -362,20 +364,14 @@ PAPER_SEEDS = (101, 102, 103)  # the finetuning seeds; the cpu study used 1-3, i
 # scripts' evaluation seeds (finetuning seed + 10000: the same episodes for every method of a seed), context
 # PROTOCOL_CONTEXT and target return PROTOCOL_RTG (raw reward units), chosen from the pretraining curve: context 5
 # and target 3600 are ODT's, ODT+TD3's and IQL's own evaluation (Yan et al.'s --eval_context_length 5 and
-# --eval_rtg 3600), so their native and common scores coincide, and a 1500-update DT scored 65.5 at context 5 where
-# the hopper preset's c_online 1 gave 17.6 (measured before this scale). To be confirmed on the converged DT's curve
-# (the same rule as the length: settled before the first run).
+# --eval_rtg 3600), so their native and common scores coincide; on the converged DT's curve (5000 updates) every
+# context and target scores within 1.5 points of each other (context 5, target 3600: 29.6), so this choice costs
+# the DT nothing. Its sampled policy scores 21.3-26.5 there (entropy on the data -1.00 for 3 action dims).
 PROTOCOL_CONTEXT = "5"
 PROTOCOL_RTG = "3600"
-# Flags the scripts do not have yet (the proposed design: docs/pretrain_dt.md, "What the scripts lack for the
-# study's protocol"). A run that needs one waits (listed by the dry run, not started) until it is in the tree.
+# Every method logs the common protocol (--protocol-context, --protocol-rtg) and the sampled policy's score
+# (--eval-stochastic) beside its native evaluation; common/evaluation.py's protocol_evaluations.
 PROTOCOL = ("--protocol-context", PROTOCOL_CONTEXT, "--protocol-rtg", PROTOCOL_RTG, "--eval-stochastic")
-for _script in ("grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py", "odt_td3.py", "iql.py"):
-    PENDING[(_script, "--protocol-context")] = "the common evaluation protocol (--protocol-context, --protocol-rtg)"
-    PENDING[(_script, "--protocol-rtg")] = "the common evaluation protocol (--protocol-context, --protocol-rtg)"
-    PENDING[(_script, "--eval-stochastic")] = "the per-iteration score of the sampled policy (--eval-stochastic)"
-for _flag in ("--pretrain-learning-rate", "--pretrain-batch-size", "--pretrain-seed"):
-    PENDING[("odt_td3.py", _flag)] = "ODT+TD3's pretraining recipe apart from its online one (--pretrain-*)"
 SMALL_MODEL = ("--hidden-size", "128", "--n-layer", "3", "--n-head", "1")
 # Where a published per-iteration setting costs too much on 2 CPU cores, the budget is cut in iterations (never
 # in per-iteration work) and the cost measured is stated here: seconds per iteration on this machine under load.
@@ -457,9 +453,11 @@ PAPER_DT = (*SMALL_MODEL, "--batch-size", "64", "--learning-rate", "1e-3", "--wa
 # length, data, model and recipe (batch 64, lr 1e-3, warmup 500, the pretraining seed), online at Yan et al.'s
 # per-iteration settings (odt_td3.py's presets: 300 actor updates of batch 256 at context 20, one trajectory, eval
 # context 5, lr 1e-4). ODT (odt_shared) finetunes the shared DT instead; the pretraining flags do not apply to it.
-PAPER_ODT_TD3 = ("--iterations", BASELINE_ITERATIONS, *SMALL_MODEL, "--pretrain-updates", PAPER_PRETRAIN_UPDATES,
-                 "--pretrain-batch-size", "64", "--pretrain-learning-rate", "1e-3", "--warmup-steps", "500",
-                 "--pretrain-seed", str(PAPER_PRETRAIN_SEED), *PROTOCOL, "--no-cuda")  # fmt: skip
+PAPER_ODT_TD3 = ("--iterations", BASELINE_ITERATIONS, *SMALL_MODEL, *PROTOCOL, "--no-cuda")  # every odt_td3.py run
+# the runs that pretrain in odt_td3.py (not odt_shared, which finetunes the shared DT: there is no pretraining to set)
+PAPER_ODT_TD3_PRETRAIN = ("--pretrain-updates", PAPER_PRETRAIN_UPDATES, "--pretrain-batch-size", "64",
+                          "--pretrain-learning-rate", "1e-3", "--warmup-steps", "500",
+                          "--pretrain-seed", str(PAPER_PRETRAIN_SEED))  # fmt: skip
 SCALES["cpu-paper"] = Scale(
     "the paper's per-iteration configuration, small model, one converged shared DT, one protocol (2 CPU cores)",
     seeds=len(PAPER_SEEDS),
@@ -474,6 +472,8 @@ SCALES["cpu-paper"] = Scale(
         "ppo_dt.py": ("--iterations", PAPER_ITERATIONS, *PROTOCOL, "--no-cuda"),
         "q_grpo_dt.py": ("--iterations", PAPER_ITERATIONS, *PROTOCOL, "--no-cuda"),
         "odt_td3.py": PAPER_ODT_TD3,
+        "odt_td3": PAPER_ODT_TD3_PRETRAIN,
+        "odt_td3_no_rl": PAPER_ODT_TD3_PRETRAIN,
         # Yan et al.'s IQL per iteration (300 critic steps, each followed by an actor step, batch 256); its critic
         # pretrains for as many steps as the DT did (iql.py's default: the checkpoint's update count)
         "iql.py": ("--iterations", BASELINE_ITERATIONS, *PROTOCOL, "--no-cuda"),

@@ -179,7 +179,29 @@ def test_a_typo_in_a_registered_flag_fails_the_parse_check():
         parsed(run)
 
 
-def test_a_typo_beside_a_pending_flag_still_fails_the_parse_check():
+PROTOCOL_FLAGS = ("--protocol-context", "--protocol-rtg", "--eval-stochastic")
+
+
+@pytest.fixture
+def protocol_flags_pending(monkeypatch):
+    """The tree as it was before the finetuning scripts had the study's protocol flags: each is registered as
+    pending and the scripts' Args lack it (PENDING is empty once every flag exists, so the waiting logic is
+    tested on this stand-in)."""
+    import repro.plan as plan
+
+    real = plan.script_fields
+    for script in ("grpo_dt.py", "ppo_dt.py", "q_grpo_dt.py", "odt_td3.py", "iql.py"):
+        for flag in PROTOCOL_FLAGS:
+            monkeypatch.setitem(registry.PENDING, (script, flag), "the common evaluation protocol")
+
+    def lacking(script, repo=REPO):
+        return frozenset(f for f in real(script, repo) if f not in PROTOCOL_FLAGS)
+
+    monkeypatch.setattr(plan, "script_fields", lacking)
+    monkeypatch.setattr(sys.modules[__name__], "script_fields", lacking)
+
+
+def test_a_typo_beside_a_pending_flag_still_fails_the_parse_check(protocol_flags_pending):
     runs = [r for r in all_registered_commands().values() if missing_reason(r.script, r.argv) is not None]
     assert runs, "no registered command waits for a pending flag: this test has nothing to check"
     run = runs[0]
@@ -200,13 +222,12 @@ def test_a_methods_flag_wins_over_the_scales():
 
 def test_pending_holds_only_flags_their_scripts_lack():
     """A flag registered as pending that its script has since gained would let a run wait for nothing."""
-    assert registry.PENDING
     for script, flag in registry.PENDING:
         have = script_fields(script)
         assert flag not in have and "--no-" + flag[2:] not in have, (script, flag)
 
 
-def test_waiting_runs_are_counted_once_under_their_exact_reason():
+def test_waiting_runs_are_counted_once_under_their_exact_reason(protocol_flags_pending):
     # "grpo_dt.py has no ..." is a substring of "q_grpo_dt.py has no ...": a substring count gave GRPO-DT 21 runs
     plan = build_plan("study-paper", "cpu-paper")
     counts = {}
@@ -729,11 +750,14 @@ def test_cpu_paper_seeds_are_new_and_every_method_starts_from_the_one_shared_dt(
 
 # what each script's runs may set beside the preset: bookkeeping, the budget, and the stated deviations (comments
 # at SCALES["cpu-paper"]); everything else must be what the script's preset resolves to for the dataset
-BOOKKEEPING = {"env_id", "seed", "run_dir", "resume", "pretrained_path", "cuda", "dataset_path", "iterations"}
+# the protocol flags add evaluations only: no training value changes
+BOOKKEEPING = {"env_id", "seed", "run_dir", "resume", "pretrained_path", "cuda", "dataset_path", "iterations",
+               "protocol_context", "protocol_rtg", "eval_stochastic"}  # fmt: skip
 PAPER_DEVIATIONS = {
     "pretrain_dt.py": {"hidden_size", "n_layer", "n_head", "batch_size", "learning_rate", "warmup_steps",
                        "num_updates", "eval_context", "eval_rtg"},
-    "odt_td3.py": {"hidden_size", "n_layer", "n_head", "pretrain_updates", "warmup_steps"},
+    "odt_td3.py": {"hidden_size", "n_layer", "n_head", "pretrain_updates", "warmup_steps", "pretrain_learning_rate",
+                   "pretrain_batch_size", "pretrain_seed"},
 }  # fmt: skip
 
 
