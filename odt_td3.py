@@ -299,8 +299,7 @@ def validate_args(args: Args) -> None:
     check_args(
         args,
         positive=("iterations", "save_every", "generated_steps", "actor_steps", "batch_size", "context",
-                  "eval_context", "rtg_scale", "replay_size", "pretrain_learning_rate", "pretrain_batch_size",
-                  "rollout_envs", "learning_rate", "warmup_steps",
+                  "eval_context", "rtg_scale", "replay_size", "rollout_envs", "learning_rate", "warmup_steps",
                   "grad_clip", "hidden_size", "n_layer", "n_head", "init_temperature", "temperature_lr", "critic_lr",
                   "critic_hidden", "eval_every", "eval_episodes", "log_every", "actor_update_interval"),
         non_negative=("pretrain_updates", "min_env_steps", "weight_decay", "alpha", "pretrain_alpha",
@@ -308,6 +307,8 @@ def validate_args(args: Args) -> None:
         unit_half_open=("gamma", "tau"),
         multiple_of=(("hidden_size", "n_head"),),
     )  # fmt: skip
+    # after the online values they default to, so that a bad --batch-size or --learning-rate is one line, not two
+    check_args(args, positive=("pretrain_learning_rate", "pretrain_batch_size"))
     if not 0 <= args.dropout < 1:
         raise UserError(f"--dropout must be in [0, 1), got {args.dropout}")
     if args.eval_stochastic and args.mode == "odt_td3" and args.exploration_noise == 0:

@@ -374,15 +374,19 @@ PROTOCOL_RTG = "3600"
 PROTOCOL = ("--protocol-context", PROTOCOL_CONTEXT, "--protocol-rtg", PROTOCOL_RTG, "--eval-stochastic")
 SMALL_MODEL = ("--hidden-size", "128", "--n-layer", "3", "--n-head", "1")
 # Where a published per-iteration setting costs too much on 2 CPU cores, the budget is cut in iterations (never
-# in per-iteration work) and the cost measured is stated here: seconds per iteration on this machine under load.
-# GRPO-DT (hopper preset, from a 1500-update DT): 25 s early, 45-50 s once episodes last longer, about 1-1.5 h per
-# 100 iterations. ODT+TD3 (docs/pretrain_dt.md, "Cost of one iteration"): about 45-60 s per iteration on an idle
-# core, estimated from a run under load, so the baselines keep their published iteration and GRPO-DT's budget.
-# Estimate of the whole study before the speed work: study-paper ~70 CPU-hours (15 GRPO-DT runs ~19 h, 6 PPO-DT ~6 h,
-# 6 Q-guided ~9 h, 24 ODT / ODT+TD3 / control / IQL runs ~36 h), study-paper-ablation 8 more GRPO-DT runs ~10 h:
-# about 40 h on 2 cores. BASELINE_ITERATIONS 50 would spare ~18 h, at unequal iterations.
+# in per-iteration work) and the cost measured is stated here. Measured on an idle machine after the speed work
+# (docs/grpo_dt.md "Speed", benchmarks/bench_iteration.py, commit e4b851d): one GRPO-DT iteration at the hopper
+# preset with a policy whose episodes last 722 steps 19.7 s (two runs at once: 26.4 s each), about 35 min per 100
+# iterations; one PPO-DT iteration 8.8 s; one ODT+TD3 iteration (300 actor updates of batch 256 at context 20, with
+# their critic updates, Yan et al.'s) 6.2-6.4 min, almost all updates. 100 ODT+TD3 iterations would be 10.5 h per run
+# and the 24 ODT / ODT+TD3 / control / IQL runs about 250 h, so the baselines run BASELINE_ITERATIONS = 20 of their
+# published iterations (about 2.1 h per ODT+TD3 run, 6000 actor updates): 4x the wall time of GRPO-DT's 100, so the
+# equal-wall-time comparison lies inside every baseline's curve, and the equal-iteration one is read at 20. The
+# whole study: GRPO-DT 15 runs ~9 h, PPO-DT 6 ~1.5 h, Q-guided 6 (not measured; ~GRPO-DT's), the 2 shared DTs
+# and README's ~2.5 h, the 24 baseline runs ~50 h (ODT and IQL assumed as costly as ODT+TD3): ~70 core-hours,
+# about 35-40 h on 2 cores running two at a time; study-paper-ablation 8 more GRPO-DT runs ~5 h.
 PAPER_ITERATIONS = "100"  # GRPO-DT, PPO-DT, Q-guided GRPO-DT (the study needs >= 100 or a flat curve)
-BASELINE_ITERATIONS = "100"  # ODT, ODT+TD3, IQL: 300 updates of 256 at context 20 per iteration (published)
+BASELINE_ITERATIONS = "20"  # ODT, ODT+TD3, IQL: 300 updates of 256 at context 20 per iteration (published)
 
 METHODS.update(
     {
