@@ -58,6 +58,7 @@ from common.model import (
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
 )
+from common.presets import GRPO_DT, N_FULL
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
     Run,
@@ -71,32 +72,7 @@ from common.runs import (
 from common.state import BatchEnv
 from common.video import record_episode
 
-# The paper's GRPO-DT table (appendix, Table "domain-specific"), one row per dataset name.
-# Columns: n_batch, c_offline, c_online, g_online, L_traj, L_eval, gamma, epsilon, Delta_r, lr, kappa_init.
-_COLUMNS = ("n_batch", "c_offline", "c_online", "g_online", "l_traj", "l_eval", "gamma", "clip_eps", "delta_r",
-            "learning_rate", "kappa_init")  # fmt: skip
-_TABLE = {
-    "hopper-medium-v2":          (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
-    "hopper-medium-replay-v2":   (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
-    "hopper-random-v2":          (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
-    "walker2d-medium-v2":        (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.04),
-    "walker2d-medium-replay-v2": (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.04),
-    "walker2d-random-v2":        (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.20),
-    "ant-medium-v2":             (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.04),
-    "ant-medium-replay-v2":      (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.04),
-    "ant-random-v2":             (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.20),
-    "door-cloned-v1":            (512, 5, 1, 3000, 10, 100, 0.99, 0.3, 0.5, 3e-5, 0.10),
-    "door-human-v1":             (512, 5, 1, 3000, 10, 100, 0.99, 0.3, 0.4, 3e-5, 0.04),
-    "pen-cloned-v1":             (512, 5, 1, 6000, 3, 30, 0.99, 0.3, 0.0, 3e-5, 0.02),
-    "pen-human-v1":              (512, 5, 1, 6000, 3, 30, 0.99, 0.3, 0.0, 3e-5, 0.02),
-    "hammer-cloned-v1":          (512, 5, 5, 4000, 10, 100, 0.99, 0.3, 0.0, 3e-5, 0.05),
-    "hammer-human-v1":           (512, 5, 5, 4000, 10, 100, 0.99, 0.3, 0.8, 3e-5, 0.05),
-    "antmaze-umaze-v2":          (256, 5, 1, 2, 10, 200, 1.0, 0.2, 0.0, 5e-5, 0.05),
-    "antmaze-umaze-diverse-v2":  (256, 1, 5, 2, 10, 200, 1.0, 0.2, 0.0, 5e-5, 0.05),
-}  # fmt: skip
-PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
-# Paper appendix: 1 full trajectory per iteration on MuJoCo and AntMaze, 5 on Adroit.
-N_FULL = {"mujoco": 1, "adroit": 5, "antmaze": 1}
+PRESETS = GRPO_DT  # the paper's GRPO-DT table, one row per dataset name (common/presets.py)
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
 # Reset seeds of the full-trajectory ablation's group starts: seed * ROLLOUT_SEED_STRIDE + this + iteration *

@@ -51,6 +51,7 @@ from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, returns_
 from common.envs import DatasetError, get_spec, transform_reward
 from common.evaluation import check_protocol, evaluate, protocol_evaluations
 from common.model import ContextWindow, build_optimizer, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
+from common.presets import IQL
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
     Run,
@@ -65,45 +66,7 @@ from common.state import BatchEnv
 from common.td3 import polyak_update
 from common.video import record_episode
 
-# Per-dataset values (docs/iql.md, implementation details 2-5). Yan et al.'s code is the source wherever its values
-# carry over (get_args.py defaults and the per-dataset flags of its readme.md commands):
-#   expectile, beta: get_args.py's IQL_ratio 0.7 / IQL_beta 3, "adroit: 0.9 / 10". Their code names no AntMaze value:
-#     0.9 / 10 there is IQL's own AntMaze setting (Kostrikov et al. 2021, also CORL's) (decision);
-#   critic_lr, gamma: 1e-3 / 0.99 by default; 2e-4 on Adroit and AntMaze, gamma 0.998 on AntMaze (readme);
-#   batch_size: 256 (get_args.py; the readme changes it nowhere);
-#   learning_rate, weight_decay: the DT's LAMB settings, 1e-4 / 5e-4 by default; walker2d 1e-3 / 1e-3; ant, Adroit
-#     and AntMaze weight decay 1e-4 (readme);
-#   eval_context: 5 by default, 1 on hammer, door and AntMaze (readme's eval_context_length), capped at the DT's K;
-#   eval_rtg, online_rtg: raw reward units. MuJoCo: the readme's (hopper 3600 / 7200, walker2d and ant
-#     5000 / 10000). Adroit and AntMaze: the readme's values are in their transformed-reward units with a per-family
-#     RTG scale that this project does not use, so these are odt_td3.py's: both = the paper's g_online (decision);
-#   replay_size: 1000 by default, 5000 Adroit, 2000 AntMaze (readme);
-#   min_env_steps: the readme's minimum_sapairs_per_iter: 1000 on random, Adroit and AntMaze datasets;
-#   pretrain_updates: the pretraining length of every method here (odt_td3.py's: ODT's main.py default 5000 and Yan
-#     et al.'s readme commands), used when the DT checkpoint does not record its own (paper appendix: IQL's
-#     pretraining matches the other methods').
-_COLUMNS = ("expectile", "beta", "critic_lr", "gamma", "batch_size", "learning_rate", "weight_decay", "eval_context",
-            "eval_rtg", "online_rtg", "replay_size", "min_env_steps", "pretrain_updates")  # fmt: skip
-_TABLE = {
-    "hopper-medium-v2":          (0.7, 3.0, 1e-3, 0.99, 256, 1e-4, 5e-4, 5, 3600, 7200, 1000, 0, 5000),
-    "hopper-medium-replay-v2":   (0.7, 3.0, 1e-3, 0.99, 256, 1e-4, 5e-4, 5, 3600, 7200, 1000, 0, 5000),
-    "hopper-random-v2":          (0.7, 3.0, 1e-3, 0.99, 256, 1e-4, 5e-4, 5, 3600, 7200, 1000, 1000, 5000),
-    "walker2d-medium-v2":        (0.7, 3.0, 1e-3, 0.99, 256, 1e-3, 1e-3, 5, 5000, 10000, 1000, 0, 10000),
-    "walker2d-medium-replay-v2": (0.7, 3.0, 1e-3, 0.99, 256, 1e-3, 1e-3, 5, 5000, 10000, 1000, 0, 10000),
-    "walker2d-random-v2":        (0.7, 3.0, 1e-3, 0.99, 256, 1e-3, 1e-3, 5, 5000, 10000, 1000, 1000, 10000),
-    "ant-medium-v2":             (0.7, 3.0, 1e-3, 0.99, 256, 1e-4, 1e-4, 5, 5000, 10000, 1000, 0, 5000),
-    "ant-medium-replay-v2":      (0.7, 3.0, 1e-3, 0.99, 256, 1e-4, 1e-4, 5, 5000, 10000, 1000, 0, 5000),
-    "ant-random-v2":             (0.7, 3.0, 1e-3, 0.99, 256, 1e-4, 1e-4, 5, 5000, 10000, 1000, 1000, 5000),
-    "door-cloned-v1":            (0.9, 10.0, 2e-4, 0.99, 256, 1e-4, 1e-4, 1, 3000, 3000, 5000, 1000, 40000),
-    "door-human-v1":             (0.9, 10.0, 2e-4, 0.99, 256, 1e-4, 1e-4, 1, 3000, 3000, 5000, 1000, 40000),
-    "pen-cloned-v1":             (0.9, 10.0, 2e-4, 0.99, 256, 1e-4, 1e-4, 5, 6000, 6000, 5000, 1000, 40000),
-    "pen-human-v1":              (0.9, 10.0, 2e-4, 0.99, 256, 1e-4, 1e-4, 5, 6000, 6000, 5000, 1000, 40000),
-    "hammer-cloned-v1":          (0.9, 10.0, 2e-4, 0.99, 256, 1e-4, 1e-4, 1, 4000, 4000, 5000, 1000, 40000),
-    "hammer-human-v1":           (0.9, 10.0, 2e-4, 0.99, 256, 1e-4, 1e-4, 1, 4000, 4000, 5000, 1000, 40000),
-    "antmaze-umaze-v2":          (0.9, 10.0, 2e-4, 0.998, 256, 1e-4, 1e-4, 1, 2, 2, 2000, 1000, 200000),
-    "antmaze-umaze-diverse-v2":  (0.9, 10.0, 2e-4, 0.998, 256, 1e-4, 1e-4, 1, 2, 2, 2000, 1000, 200000),
-}  # fmt: skip
-PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
+PRESETS = IQL  # per-dataset values from Yan et al.'s code and IQL's own (common/presets.py, docs/iql.md)
 EXP_ADV_MAX = 100.0  # Yan et al. (and Kostrikov et al.): exp(beta * advantage) is clamped at 100
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003

@@ -61,6 +61,7 @@ from common.model import (
     tanh_gaussian_entropy,
     tanh_gaussian_log_prob,
 )
+from common.presets import ODT_TD3
 from common.runs import (
     Run,
     UserError,
@@ -74,43 +75,7 @@ from common.state import BatchEnv
 from common.td3 import TwinCritic, polyak_update, td3_target
 from common.video import record_episode
 
-# Per-dataset values: Yan et al.'s published commands (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers,
-# readme.md "Commands for Reproducing Results"), with get_args.py's defaults where a command sets nothing. The
-# paper runs both baselines from that code with these values. tests/data/odt_td3_commands.csv transcribes the
-# commands and tests/test_odt_td3.py checks this table against it row by row. Column <- their flag:
-#   context <- --K (default 20); eval_context <- --eval_context_length (default 5: rollouts and evaluation);
-#   batch_size <- --batch_size (default 256; no command sets it); eval_rtg, online_rtg <- --eval_rtg / --online_rtg
-#     (defaults 3600 / 7200), in their transformed-reward units (reward_transform);
-#   learning_rate, weight_decay <- --learning_rate / --weight_decay (defaults 1e-4 / 5e-4);
-#   pretrain_updates <- --num_updates_per_pretrain_iter x --max_pretrain_iters (defaults 5000 x 1; AntMaze 5000 x 40),
-#     counted in actor updates; actor_update_interval <- --num_actor_update_interval (default 2: one actor update
-#     every 2 critic updates; 1 on Adroit and AntMaze); critic_lr <- --critic_learning_rate (default 1e-3);
-#   gamma <- --gamma (default 0.99); replay_size <- --replay_size (default 1000 trajectories);
-#   min_env_steps <- --minimum_sapairs_per_iter (default 0; main.py asserts > 0 on *-random-* datasets);
-#   pretrain_alpha <- --RL_from_start 1 (AntMaze): the RL term's weight during pretraining is then --actor_rl_coeff.
-_COLUMNS = ("context", "eval_context", "batch_size", "eval_rtg", "online_rtg", "learning_rate", "weight_decay",
-            "pretrain_updates", "actor_update_interval", "critic_lr", "gamma", "replay_size", "min_env_steps",
-            "pretrain_alpha")  # fmt: skip
-_TABLE = {
-    "hopper-medium-v2":          (20, 5, 256, 3600, 7200, 1e-4, 5e-4, 5000, 2, 1e-3, 0.99, 1000, 0, 0.0),
-    "hopper-medium-replay-v2":   (20, 5, 256, 3600, 7200, 1e-4, 5e-4, 5000, 2, 1e-3, 0.99, 1000, 0, 0.0),
-    "hopper-random-v2":          (20, 5, 256, 3600, 7200, 1e-4, 5e-4, 5000, 2, 1e-3, 0.99, 1000, 1000, 0.0),
-    "walker2d-medium-v2":        (20, 5, 256, 5000, 10000, 1e-3, 1e-3, 10000, 2, 1e-3, 0.99, 1000, 0, 0.0),
-    "walker2d-medium-replay-v2": (20, 5, 256, 5000, 10000, 1e-3, 1e-3, 10000, 2, 1e-3, 0.99, 1000, 0, 0.0),
-    "walker2d-random-v2":        (20, 5, 256, 5000, 10000, 1e-3, 1e-3, 10000, 2, 1e-3, 0.99, 1000, 1000, 0.0),
-    "ant-medium-v2":             (20, 5, 256, 5000, 10000, 1e-4, 1e-4, 5000, 2, 1e-3, 0.99, 1000, 0, 0.0),
-    "ant-medium-replay-v2":      (20, 5, 256, 5000, 10000, 1e-4, 1e-4, 5000, 2, 1e-3, 0.99, 1000, 0, 0.0),
-    "ant-random-v2":             (20, 5, 256, 5000, 10000, 1e-4, 1e-4, 5000, 2, 1e-3, 0.99, 1000, 1000, 0.0),
-    "door-cloned-v1":            (5, 1, 256, 40, 40, 1e-4, 1e-4, 40000, 1, 2e-4, 0.99, 5000, 1000, 0.0),
-    "door-human-v1":             (5, 1, 256, 40, 40, 1e-4, 1e-4, 40000, 1, 2e-4, 0.99, 5000, 1000, 0.0),
-    "pen-cloned-v1":             (5, 5, 256, 120, 120, 1e-4, 1e-4, 40000, 1, 2e-4, 0.99, 5000, 1000, 0.0),
-    "pen-human-v1":              (5, 5, 256, 120, 120, 1e-4, 1e-4, 40000, 1, 2e-4, 0.99, 5000, 1000, 0.0),
-    "hammer-cloned-v1":          (5, 1, 256, 160, 160, 1e-4, 1e-4, 40000, 1, 2e-4, 0.99, 5000, 1000, 0.0),
-    "hammer-human-v1":           (5, 1, 256, 160, 160, 1e-4, 1e-4, 40000, 1, 2e-4, 0.99, 5000, 1000, 0.0),
-    "antmaze-umaze-v2":          (1, 1, 256, -100, -100, 1e-4, 1e-4, 200000, 1, 2e-4, 0.998, 2000, 1000, 0.1),
-    "antmaze-umaze-diverse-v2":  (1, 1, 256, -100, -100, 1e-4, 1e-4, 200000, 1, 2e-4, 0.998, 2000, 1000, 0.1),
-}  # fmt: skip
-PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
+PRESETS = ODT_TD3  # Yan et al.'s published per-dataset commands, one row per dataset name (common/presets.py)
 # Their main.py (Experiment.__init__): reward_scale, the RTG scale, is 1.0 when the name contains pen, hammer
 # (or relocate, maze2d) and 0.001 otherwise (MuJoCo, door, AntMaze). It multiplies the transformed rewards.
 RTG_SCALE_BY_FAMILY = {"pen": 1.0, "hammer": 1.0}

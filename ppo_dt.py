@@ -55,6 +55,7 @@ from common.model import (
     tanh_gaussian_kl,
     tanh_gaussian_log_prob,
 )
+from common.presets import PPO_DT
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
     Run,
@@ -68,30 +69,7 @@ from common.runs import (
 from common.state import BatchEnv
 from common.video import record_episode
 
-# The paper's PPO-DT table (appendix, Table "ppo-domain-specific"), one row per dataset name.
-# Columns: n_batch, c_offline, c_online, g_online, K_PPO, lr_policy, lr_value, kappa_init.
-_COLUMNS = ("n_batch", "c_offline", "c_online", "g_online", "k_ppo", "learning_rate", "value_learning_rate",
-            "kappa_init")  # fmt: skip
-_TABLE = {
-    "hopper-medium-v2":          (256, 20, 1, 7200, 8, 5e-5, 1e-3, 0.02),
-    "hopper-medium-replay-v2":   (256, 20, 1, 7200, 8, 5e-5, 1e-3, 0.02),
-    "hopper-random-v2":          (256, 20, 1, 7200, 8, 5e-5, 1e-3, 0.04),
-    "walker2d-medium-v2":        (256, 20, 1, 10000, 8, 5e-5, 1e-3, 0.02),
-    "walker2d-medium-replay-v2": (256, 20, 1, 10000, 8, 5e-5, 1e-3, 0.02),
-    "walker2d-random-v2":        (256, 20, 1, 10000, 8, 5e-5, 1e-3, 0.20),
-    "ant-medium-v2":             (256, 20, 1, 12000, 8, 5e-5, 1e-3, 0.02),
-    "ant-medium-replay-v2":      (256, 20, 1, 12000, 8, 5e-5, 1e-3, 0.02),
-    "ant-random-v2":             (256, 20, 1, 12000, 8, 5e-5, 1e-3, 0.02),
-    "door-cloned-v1":            (512, 5, 1, 3000, 16, 3e-5, 2e-4, 0.002),
-    "door-human-v1":             (512, 5, 1, 3000, 16, 3e-5, 2e-4, 0.002),
-    "pen-cloned-v1":             (512, 5, 1, 6000, 8, 3e-5, 2e-4, 0.04),
-    "pen-human-v1":              (512, 5, 1, 6000, 8, 3e-5, 2e-4, 0.04),
-    "hammer-cloned-v1":          (512, 5, 5, 4000, 16, 3e-5, 2e-4, 0.005),
-    "hammer-human-v1":           (512, 5, 5, 4000, 16, 3e-5, 2e-4, 0.005),
-    "antmaze-umaze-v2":          (256, 5, 1, 2, 8, 5e-5, 1e-3, 0.02),
-    "antmaze-umaze-diverse-v2":  (256, 1, 5, 2, 8, 5e-5, 1e-3, 0.02),
-}  # fmt: skip
-PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
+PRESETS = PPO_DT  # the paper's PPO-DT table, one row per dataset name (common/presets.py)
 # Paper's common table: value MLP "embedding dimension 256 for MuJoCo, 512 for others"; appendix:
 # LayerNorm in the value network on Adroit and AntMaze (following ODT+TD3).
 VALUE_HIDDEN = {"mujoco": 256, "adroit": 512, "antmaze": 512}

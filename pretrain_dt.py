@@ -48,30 +48,11 @@ from common.model import (
     tanh_gaussian_entropy,
     tanh_gaussian_log_prob,
 )
+from common.presets import PRETRAIN_DT
 from common.runs import Run, UserError, apply_learning_rate, check_args, prepare_run_dir, write_config
 from common.video import record_episode
 
-# Per-dataset values. c_offline and n_batch: the paper's GRPO-DT table (Table "domain-specific");
-# num_updates: the pretraining lengths of ODT's main.py (5000) and of Yan et al.'s readme commands
-# (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers: 10000 on walker2d, 40000 on Adroit, 5000 x 40
-# on AntMaze); g_online (used as the evaluation RTG) and c_online (evaluation context) from the same
-# table, so the pretrained DT is scored the way finetuning will condition it.
-PRESETS = {
-    **{f"hopper-{q}-v2": dict(context=20, batch_size=256, num_updates=5000, eval_rtg=7200, eval_context=1)
-       for q in ("random", "medium", "medium-replay")},
-    **{f"walker2d-{q}-v2": dict(context=20, batch_size=256, num_updates=10000, eval_rtg=10000, eval_context=1)
-       for q in ("random", "medium", "medium-replay")},
-    **{f"ant-{q}-v2": dict(context=20, batch_size=256, num_updates=5000, eval_rtg=12000, eval_context=1)
-       for q in ("random", "medium", "medium-replay")},
-    **{f"door-{q}-v1": dict(context=5, batch_size=512, num_updates=40000, eval_rtg=3000, eval_context=1)
-       for q in ("human", "cloned")},
-    **{f"pen-{q}-v1": dict(context=5, batch_size=512, num_updates=40000, eval_rtg=6000, eval_context=1)
-       for q in ("human", "cloned")},
-    **{f"hammer-{q}-v1": dict(context=5, batch_size=512, num_updates=40000, eval_rtg=4000, eval_context=5)
-       for q in ("human", "cloned")},
-    "antmaze-umaze-v2": dict(context=5, batch_size=256, num_updates=200000, eval_rtg=2, eval_context=1),
-    "antmaze-umaze-diverse-v2": dict(context=1, batch_size=256, num_updates=200000, eval_rtg=2, eval_context=5),
-}  # fmt: skip
+PRESETS = PRETRAIN_DT  # per-dataset pretraining lengths and evaluation settings (common/presets.py)
 # RTG scale (ODT's main.py: 0.001, 1.0 on AntMaze): rewards are in raw units on MuJoCo and Adroit, 0/1 on AntMaze.
 RTG_SCALE = {"mujoco": 1e-3, "adroit": 1e-3, "antmaze": 1.0}
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes use seeds disjoint from training's

@@ -62,6 +62,7 @@ from common.model import (
     tanh_gaussian_mean_action,
     tanh_gaussian_sample,
 )
+from common.presets import GRPO_DT, N_FULL
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
     Run,
@@ -76,37 +77,13 @@ from common.state import BatchEnv
 from common.td3 import TwinCritic, polyak_update, td3_target
 from common.video import record_episode
 
-# The paper's GRPO-DT table (appendix, Table "domain-specific"), one row per dataset name, as in
-# grpo_dt.py. Q-guided GRPO-DT uses n_batch, c_online, g_online, epsilon and Delta_r from it; the
-# columns in PRESET_UNUSED have no meaning here (no sub-trajectory rollouts: L_traj, L_eval and
-# their gamma) or are replaced by the Q-guided values of the appendix (lr 1e-5, kappa_init 1e-2).
-# Delta_r: the appendix names only the learning rate and kappa_init as this variant's changes, so it
-# keeps the table's value (a margin on Q values here); the run logs the kept fraction (sub/kept_fraction).
-_COLUMNS = ("n_batch", "c_offline", "c_online", "g_online", "l_traj", "l_eval", "gamma", "clip_eps", "delta_r",
-            "learning_rate", "kappa_init")  # fmt: skip
-_TABLE = {
-    "hopper-medium-v2":          (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
-    "hopper-medium-replay-v2":   (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
-    "hopper-random-v2":          (256, 20, 1, 7200, 15, 400, 0.995, 0.2, 2.0, 5e-5, 0.20),
-    "walker2d-medium-v2":        (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.04),
-    "walker2d-medium-replay-v2": (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.04),
-    "walker2d-random-v2":        (256, 20, 1, 10000, 15, 400, 0.995, 0.3, 2.0, 5e-5, 0.20),
-    "ant-medium-v2":             (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.04),
-    "ant-medium-replay-v2":      (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.04),
-    "ant-random-v2":             (256, 20, 1, 12000, 15, 200, 0.995, 0.3, 2.0, 5e-5, 0.20),
-    "door-cloned-v1":            (512, 5, 1, 3000, 10, 100, 0.99, 0.3, 0.5, 3e-5, 0.10),
-    "door-human-v1":             (512, 5, 1, 3000, 10, 100, 0.99, 0.3, 0.4, 3e-5, 0.04),
-    "pen-cloned-v1":             (512, 5, 1, 6000, 3, 30, 0.99, 0.3, 0.0, 3e-5, 0.02),
-    "pen-human-v1":              (512, 5, 1, 6000, 3, 30, 0.99, 0.3, 0.0, 3e-5, 0.02),
-    "hammer-cloned-v1":          (512, 5, 5, 4000, 10, 100, 0.99, 0.3, 0.0, 3e-5, 0.05),
-    "hammer-human-v1":           (512, 5, 5, 4000, 10, 100, 0.99, 0.3, 0.8, 3e-5, 0.05),
-    "antmaze-umaze-v2":          (256, 5, 1, 2, 10, 200, 1.0, 0.2, 0.0, 5e-5, 0.05),
-    "antmaze-umaze-diverse-v2":  (256, 1, 5, 2, 10, 200, 1.0, 0.2, 0.0, 5e-5, 0.05),
-}  # fmt: skip
-PRESETS = {name: dict(zip(_COLUMNS, row)) for name, row in _TABLE.items()}
+# The paper's GRPO-DT table (common/presets.py), as grpo_dt.py reads it. Q-guided GRPO-DT uses n_batch, c_online,
+# g_online, epsilon and Delta_r from it; the columns in PRESET_UNUSED have no meaning here (no sub-trajectory
+# rollouts: L_traj, L_eval and their gamma) or are replaced by the Q-guided values of the appendix (lr 1e-5,
+# kappa_init 1e-2). Delta_r: the appendix names only the learning rate and kappa_init as this variant's changes, so
+# it keeps the table's value (a margin on Q values here); the run logs the kept fraction (sub/kept_fraction).
+PRESETS = GRPO_DT
 PRESET_UNUSED = ("c_offline", "l_traj", "l_eval", "gamma", "learning_rate", "kappa_init")
-# Paper appendix: 1 full trajectory per iteration on MuJoCo and AntMaze, 5 on Adroit.
-N_FULL = {"mujoco": 1, "adroit": 5, "antmaze": 1}
 # ODT+TD3's critic conventions (Yan et al.'s ODT+TD3 code, main.py), per benchmark group.
 CRITIC_LR = {"mujoco": 1e-3, "adroit": 2e-4, "antmaze": 2e-4}
 CRITIC_GAMMA = {"mujoco": 0.99, "adroit": 0.99, "antmaze": 0.998}

@@ -478,7 +478,7 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
 def test_the_copied_grpo_table_is_grpo_dts():
     import grpo_dt
 
-    assert q_grpo_dt._TABLE == grpo_dt._TABLE  # the same paper table in both scripts (no drift)
+    assert q_grpo_dt.PRESETS is grpo_dt.PRESETS  # one paper table for both scripts (common/presets.py)
 
 
 # ---- the study's protocol flags: extra evaluations that change nothing the run trains or logs -------------------
