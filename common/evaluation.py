@@ -1,6 +1,6 @@
 """The mean-action evaluation of a Decision Transformer: the score every script logs as eval/normalized_score.
 
-n episodes in parallel (``common.state.BatchEnv``), one batched forward per step, the action tanh(mu) of the
+n episodes in parallel (``common.episodes.Episodes``), one batched forward per step, the action tanh(mu) of the
 policy (the plain output of a deterministic DT), conditioned on a target return: the protocol of the paper's
 evaluation (the mean action at g_online, 10 episodes) and of ODT's ``evaluate_episode_rtg``.
 """
@@ -14,8 +14,7 @@ import numpy as np
 import torch
 
 from common.checkpoint import check_finite
-from common.model import ContextWindow
-from common.state import BatchEnv
+from common.episodes import Episodes
 
 
 @torch.no_grad()
@@ -28,24 +27,14 @@ def evaluate(model, env_id, n_episodes, target_return, context, state_mean, stat
     under bfloat16 autocast. Returns (raw returns [n] float64, lengths [n] int64).
     """
     model.eval()
-    envs = BatchEnv(env_id, n_episodes)
-    obs = envs.reset(seed)
-    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n_episodes, float(target_return))
-    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
+    eps = Episodes(env_id, n_episodes, context, target_return, state_mean, state_std, rtg_scale, device, seed)
     returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
-    while envs.alive.any():
-        alive = np.flatnonzero(envs.alive)
-        action = window.act(model, deterministic=True, amp=bf16)[0].cpu().numpy()
-        window.push_action(alive, action[alive])
-        obs, reward, _, _ = envs.step(action)
+    while eps.alive.any():
+        action = eps.window.act(model, deterministic=True, amp=bf16)[0].cpu().numpy()
+        alive, _, reward, _, _ = eps.step(action)
         returns[alive] += reward[alive]
         lengths[alive] += 1
-        rtg[alive] -= reward[alive]
-        cont = alive[envs.alive[alive]]
-        if len(cont):
-            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
-    envs.close()
+    eps.close()
     return returns, lengths
 
 
@@ -88,35 +77,26 @@ def evaluate_sampled(model, env_id, n_episodes, target_return, context, state_me
     the mean of -log pi(a) over the visited steps (for the noise: -log N(a - mean action; 0, s^2) before the clip).
     """
     model.eval()
-    envs = BatchEnv(env_id, n_episodes)
-    obs = envs.reset(seed)
-    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n_episodes, float(target_return))
-    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
+    eps = Episodes(env_id, n_episodes, context, target_return, state_mean, state_std, rtg_scale, device, seed)
     returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
     neg_logp_sum, n_steps = 0.0, 0
-    while envs.alive.any():
-        alive = np.flatnonzero(envs.alive)
+    while eps.alive.any():
+        alive = np.flatnonzero(eps.alive)
         if model.cfg.stochastic:
-            action_t, logp, _, _ = window.act(model, deterministic=False, amp=bf16, generator=generator, rows=alive)
+            action_t, logp, _, _ = eps.window.act(model, deterministic=False, amp=bf16, generator=generator, rows=alive)
         else:
-            mean_action = window.act(model, deterministic=True, amp=bf16, rows=alive)[0]
+            mean_action = eps.window.act(model, deterministic=True, amp=bf16, rows=alive)[0]
             noise = torch.randn(mean_action.shape, generator=generator, device=mean_action.device)
             action_t = (mean_action + exploration_noise * noise).clamp(-1.0, 1.0)
             logp = (-0.5 * noise.pow(2) - np.log(exploration_noise) - 0.5 * np.log(2 * np.pi)).sum(-1)
         neg_logp_sum -= float(logp.double().sum())
         n_steps += len(alive)
-        action = np.zeros((n_episodes, envs.act_dim), dtype=np.float32)
+        action = np.zeros((n_episodes, eps.envs.act_dim), dtype=np.float32)
         action[alive] = action_t.cpu().numpy()
-        window.push_action(alive, action[alive])
-        obs, reward, _, _ = envs.step(action)
+        _, _, reward, _, _ = eps.step(action, rtg_reward=reward_fn)
         returns[alive] += reward[alive]
         lengths[alive] += 1
-        rtg[alive] -= reward[alive] if reward_fn is None else reward_fn(reward[alive])
-        cont = alive[envs.alive[alive]]
-        if len(cont):
-            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
-    envs.close()
+    eps.close()
     return returns, lengths, neg_logp_sum / max(n_steps, 1)
 
 

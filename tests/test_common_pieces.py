@@ -18,8 +18,10 @@ import ppo_dt
 import q_grpo_dt
 from common.datasets import SegmentBatcher, sample_segments, sample_trajectory_indices
 from common.envs import DATASETS, make_env, transform_reward
+from common.episodes import Episodes
 from common.evaluation import evaluate
 from common.model import DecisionTransformer, DTConfig, masked_mean, policy_on_windows, tanh_gaussian_mean_action
+from common.state import BatchEnv
 from common.td3 import TwinCritic, polyak_update, td3_target
 
 ENV = "hopper-random-v2"
@@ -149,6 +151,37 @@ def test_the_scripts_own_evaluations_score_as_the_shared_one():
     import pretrain_dt
 
     assert pretrain_dt.evaluate is evaluate
+
+
+def test_episodes_step_drops_the_rtg_rolls_the_live_windows_and_keeps_passed_envs_open():
+    """Episodes: the RTG drops by the (transformed) reward of the live rows only, the windows of the rows that go
+    on roll to the normalised next state (with roll_ended also the rows that just ended), dead rows are not
+    stepped, and a BatchEnv passed in stays open after close."""
+    mean, std = np.full(11, 0.5, np.float32), np.full(11, 2.0, np.float32)
+    eps = Episodes(ENV, 3, 2, 100.0, mean, std, 0.01, "cpu", seed=7)
+    np.testing.assert_allclose(eps.window.states[:, -1].numpy(), (eps.obs - mean) / std, rtol=1e-6)
+    np.testing.assert_allclose(eps.window.rtg[:, -1, 0].numpy(), 1.0)
+    eps.envs.alive[1] = False  # as if row 1 had ended: it must not step, drop or roll
+    action = np.full((3, 3), 0.5, np.float32)
+    alive, obs, reward, _, _ = eps.step(action, rtg_reward=lambda r: 2 * r)
+    assert alive.tolist() == [0, 2]
+    np.testing.assert_allclose(eps.rtg[[0, 2]], 100.0 - 2 * reward[[0, 2]])
+    assert eps.rtg[1] == 100.0
+    np.testing.assert_allclose(eps.window.actions[[0, 2], -2].numpy(), 0.5)  # the action, one slot back
+    np.testing.assert_allclose(eps.window.states[[0, 2], -1].numpy(), (obs[[0, 2]] - mean) / std, rtol=1e-6)
+    np.testing.assert_allclose(eps.window.rtg[[0, 2], -1, 0].numpy(), eps.rtg[[0, 2]] * 0.01, rtol=1e-6)
+    assert not bool(eps.window.mask[1, -2])  # row 1's window did not roll
+    eps.close()
+
+    envs = BatchEnv(ENV, 2)
+    eps = Episodes(ENV, 2, 1, 0.0, mean, std, 1.0, "cpu", seed=3, envs=envs)
+    eps.envs.alive[0] = False
+    before = eps.window.states[1].clone()
+    eps.step(np.zeros((2, 3), np.float32), roll_ended=True)
+    assert not torch.equal(eps.window.states[1], before)  # rolled, context 1: only the newest slot is written
+    eps.close()
+    assert envs.reset(0).shape == (2, 11)  # still open
+    envs.close()
 
 
 # ---- the reward transform --------------------------------------------------------------------------------------
