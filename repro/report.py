@@ -34,6 +34,13 @@ from repro.plan import REPO, Plan, PlanError, merge_flags, parse_flags
 from repro.registry import ADROIT, ANTMAZE, METHODS, MUJOCO, SCALES
 
 METRIC = "eval/normalized_score"
+# The study's common protocol (common/evaluation.py's protocol_evaluations): one context and target return for every
+# method, and the sampled policy's score; runs without the scripts' --protocol-* flags have neither
+PROTOCOL_METRIC = "eval/protocol_score"
+STOCHASTIC_METRIC = "eval/stochastic_score"
+# the protocol's own evaluations are the study's cost, not the method's: the wall-time axis leaves them out
+STUDY_TIMES = ("time/protocol_eval", "time/stochastic_eval")
+WALL_BUDGET_MIN = 60.0  # the equal-wall-time question a CPU user asks: which method is furthest after one hour?
 DATA_SEED = 1  # a generated stand-in depends on the seed; the table shows seed 1's, the DT seed-1 run's data
 GENERATED_STEPS = "1000000"  # the scripts' default --generated-steps
 FINAL_EVALS = 3  # a run's final score: the mean of its last 3 evaluations (less noisy than the last one alone)
@@ -61,16 +68,20 @@ def read_rows(run_dir: str) -> list[dict]:
 
 
 def read_curve(run_dir: str, metric: str = METRIC, rows: Optional[list[dict]] = None) -> dict[str, list[float]]:
-    """{'iteration', 'env_steps', 'y': lists, 'pretraining': bool} over the rows of metrics.jsonl that carry
-    ``metric`` (``rows``: those rows, already read)."""
-    xs, steps, ys, pretraining = [], [], [], False
+    """{'iteration', 'env_steps', 'y', 'minutes': lists, 'pretraining': bool} over the rows of metrics.jsonl that
+    carry ``metric`` (``rows``: those rows, already read). 'minutes': the online phase's logged seconds up to that
+    row (its time/* metrics from iteration 1 on, the protocol's own evaluations left out), in minutes."""
+    xs, steps, ys, minutes, pretraining, spent = [], [], [], [], False, 0.0
     for row in rows if rows is not None else read_rows(run_dir):
+        if row.get("iteration", 0) > 0:  # the online phase's seconds: iteration 0 holds a pretraining's, if any
+            spent += sum(v for k, v in row.items() if k.startswith("time/") and k not in STUDY_TIMES)
         if metric in row:
             pretraining = "iteration" not in row  # pretrain_dt.py logs per update
             xs.append(row.get("iteration", row.get("update")))
             steps.append(row.get("env_steps", 0))
             ys.append(float(row[metric]))
-    return {"iteration": xs, "env_steps": steps, "y": ys, "pretraining": pretraining}
+            minutes.append(spent / 60)
+    return {"iteration": xs, "env_steps": steps, "y": ys, "minutes": minutes, "pretraining": pretraining}
 
 
 def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
@@ -94,8 +105,13 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
         key = next((k for k in keys if any(k in r for r in tail)), None)
         if key is not None:
             diag[column] = float(np.mean([r[key] for r in tail if key in r]))
+    protocol = read_curve(run_dir, PROTOCOL_METRIC, rows)
+    stochastic = read_curve(run_dir, STOCHASTIC_METRIC, rows)
     return {
         "run_dir": run_dir,
+        "protocol": scores(protocol) if protocol["y"] else None,
+        "stochastic": scores(stochastic) if stochastic["y"] else None,
+        "protocol_curve": protocol,
         "finished": bool(progress.get("finished")),
         "iteration": progress.get("iteration", curve["iteration"][-1]),
         "final": final,
@@ -109,6 +125,21 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
         "nonfinite": bad,
         "dataset_source": config.get("dataset_source", ""),
     }
+
+
+def scores(curve: dict) -> dict:
+    """start (iteration 0, or None), final (mean of the last FINAL_EVALS after iteration 0) and best of a curve."""
+    online = [y for x, y in zip(curve["iteration"], curve["y"]) if x and x > 0] or curve["y"]
+    start = curve["y"][0] if curve["iteration"][0] == 0 and not curve["pretraining"] else None
+    final = curve["y"][-1] if curve["pretraining"] else float(np.mean(online[-FINAL_EVALS:]))
+    return {"start": start, "final": final, "best": max(online)}
+
+
+def at_budget(curve: dict, axis: str, budget: float) -> Optional[float]:
+    """The score of the last evaluation whose ``axis`` ('env_steps' or 'minutes') is within ``budget``; None when the
+    run's first online evaluation is already past it."""
+    inside = [y for x, b, y in zip(curve["iteration"], curve[axis], curve["y"]) if x and x > 0 and b <= budget]
+    return inside[-1] if inside else None
 
 
 def mean_std(values) -> tuple[float, float]:
@@ -213,6 +244,86 @@ def summary_markdown(plan: Plan, cells: dict) -> str:
     return "\n".join(lines)
 
 
+def plan_cells(plan: Plan, cells: dict):
+    """(dataset, method, finished finetuning summaries) in the plan's panel order, each pair once."""
+    shown = set()
+    for _, datasets, methods in plan.panels:
+        for dataset in datasets:
+            for method in methods:
+                done = [s for s in cells.get((dataset, method), []) if s["finished"]]
+                if (dataset, method) not in shown and done:
+                    shown.add((dataset, method))
+                    yield dataset, method, done
+
+
+def protocol_markdown(plan: Plan, cells: dict) -> str:
+    """The common protocol's table: every method's start, final and best under one context and target return (its
+    eval/protocol_score), the sampled policy's final score, and the method's native start -> final beside them."""
+    lines = [
+        f"| dataset | method | start (common) | final (common, mean of last {FINAL_EVALS}) | best (common) | "
+        "final, sampled policy | native: start → final | seeds |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for dataset, method, done in plan_cells(plan, cells):
+        common = [s["protocol"] for s in done if s["protocol"]]
+        sampled = [s["stochastic"]["final"] for s in done if s["stochastic"]]
+        if not common:  # a pretraining logs its own evaluation at the protocol's context and target
+            common = [{"start": None, "final": s["final"], "best": s["best"]}
+                      for s in done if s["curve"]["pretraining"]]  # fmt: skip
+        native_start = mean_std(s["start"] for s in done)[0]
+        native = fmt(*mean_std(s["final"] for s in done))
+        cols = (dataset, METHODS[method].label or method, fmt(*mean_std(c["start"] for c in common)),
+                fmt(*mean_std(c["final"] for c in common)), fmt(*mean_std(c["best"] for c in common)),
+                fmt(*mean_std(sampled)), native if math.isnan(native_start) else f"{native_start:.2f} → {native}",
+                len(done))  # fmt: skip
+        lines.append("| " + " | ".join(str(c) for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def per_seed_markdown(plan: Plan, cells: dict) -> str:
+    """One row per finished run: its seed, common-protocol and native start -> final, and its budgets."""
+    lines = ["| dataset | method | seed | common: start → final | native: start → final | iterations | env steps | "
+             "online minutes |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for dataset, method, done in plan_cells(plan, cells):
+        for s in sorted(done, key=lambda r: r["seed"]):
+            p = s["protocol"]
+            common = "-" if p is None else (f"{p['final']:.2f}" if p["start"] is None else
+                                            f"{p['start']:.2f} → {p['final']:.2f}")  # fmt: skip
+            native = f"{s['final']:.2f}" if s["start"] is None else f"{s['start']:.2f} → {s['final']:.2f}"
+            minutes = s["curve"]["minutes"][-1] if s["curve"]["minutes"] else 0.0
+            cols = (dataset, METHODS[method].label or method, s["seed"], common, native, s["iteration"],
+                    f"{s['env_steps']:,.0f}", f"{minutes:.1f}")  # fmt: skip
+            lines.append("| " + " | ".join(str(c) for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def budget_markdown(plan: Plan, cells: dict) -> str:
+    """The methods compared at equal budgets, on the common protocol's score (the native one where a run has none):
+    at the env steps and the online minutes that every finetuning run of the dataset reached (the smallest final
+    budget among them), and after WALL_BUDGET_MIN minutes ('-' for a run that ended before it)."""
+    lines = ["| dataset | method | at equal env steps | at equal online minutes | after "
+             f"{WALL_BUDGET_MIN:.0f} min |", "|---|---|---|---|---|"]  # fmt: skip
+    rows = [(d, m, [s for s in done if not s["curve"]["pretraining"]]) for d, m, done in plan_cells(plan, cells)]
+    rows = [(d, m, done) for d, m, done in rows if done]
+
+    def curve(s):
+        return s["protocol_curve"] if s["protocol"] else s["curve"]
+
+    for dataset in dict.fromkeys(d for d, _, _ in rows):
+        runs = [s for d, _, done in rows if d == dataset for s in done]
+        steps = min(curve(s)["env_steps"][-1] for s in runs)
+        minutes = min(curve(s)["minutes"][-1] for s in runs)
+        for d, method, done in rows:
+            if d != dataset:
+                continue
+            cols = [fmt(*mean_std(at_budget(curve(s), "env_steps", steps) for s in done)) + f" ({steps:,.0f})",
+                    fmt(*mean_std(at_budget(curve(s), "minutes", minutes) for s in done)) + f" ({minutes:.0f} min)",
+                    fmt(*mean_std(at_budget(curve(s), "minutes", WALL_BUDGET_MIN) if curve(s)["minutes"][-1]
+                                  >= WALL_BUDGET_MIN else None for s in done))]  # fmt: skip
+            lines.append(f"| {dataset} | {METHODS[method].label or method} | " + " | ".join(cols) + " |")
+    return "\n".join(lines)
+
+
 # A markdown file (docs/results.md, README.md) carries a generated table between two comments, and `report --embed`
 # rewrites what is between them, so the copies there cannot drift from the runs:
 #   <!-- repro:study:summary -->
@@ -261,34 +372,36 @@ def diagnostics_markdown(plan: Plan, cells: dict) -> str:
 
 
 def curves_figure(panel_title: str, datasets: list[str], series: list[tuple[str, list[dict]]], out: str,
-                  reference: Optional[dict] = None, metric: str = METRIC) -> None:  # fmt: skip
-    """One row per dataset, score against iterations (left) and env steps (right): mean and a ±std band.
+                  reference: Optional[dict] = None, metric: str = METRIC, curve: str = "curve") -> None:  # fmt: skip
+    """One row per dataset, score against iterations, env steps and online minutes: mean and a ±std band.
 
     series: (label, [run summaries, one per seed]) per dataset in ``datasets`` order, as a list of
-    dicts {dataset: [...]} flattened by the caller. reference: {dataset: DT score}, a dashed line.
+    dicts {dataset: [...]} flattened by the caller. reference: {dataset: DT score}, a dashed line. ``curve``:
+    the summaries' curve to draw ("protocol_curve": the common protocol's score).
     """
     import matplotlib
 
     matplotlib.use("Agg")  # files only
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(datasets), 2, figsize=(11, 3.4 * len(datasets)), squeeze=False)
+    fig, axes = plt.subplots(len(datasets), 3, figsize=(15, 3.4 * len(datasets)), squeeze=False)
     for row, dataset in enumerate(datasets):
-        ax_it, ax_env = axes[row]
+        ax_it, ax_env, ax_min = axes[row]
         for k, (label, by_dataset) in enumerate(series):  # one colour per method in every panel
-            runs = [s for s in by_dataset.get(dataset, []) if s["curve"]["y"]]
+            runs = [s for s in by_dataset.get(dataset, []) if s[curve]["y"]]
             if not runs:
                 continue
-            x, x_env, mean, std = seed_band(runs)
-            for ax, xs in ((ax_it, x), (ax_env, x_env)):
+            x, x_env, x_min, mean, std = seed_band(runs, curve)
+            for ax, xs in ((ax_it, x), (ax_env, x_env), (ax_min, x_min)):
                 (line,) = ax.plot(xs, mean, label=f"{label} ({len(runs)} seeds)", color=f"C{k % 10}")
                 ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
         if reference and dataset in reference:
-            for ax in (ax_it, ax_env):
+            for ax in (ax_it, ax_env, ax_min):
                 ax.axhline(reference[dataset], color="grey", linestyle="--", linewidth=1, label="DT (pretrained)")
         ax_it.set_xlabel("iteration")
         ax_env.set_xlabel("environment steps")
-        for ax in (ax_it, ax_env):
+        ax_min.set_xlabel("online minutes on this machine (mean over seeds)")
+        for ax in (ax_it, ax_env, ax_min):
             ax.set_title(dataset, fontsize=9)
             ax.set_ylabel(metric)
             ax.grid(alpha=0.3)
@@ -299,19 +412,22 @@ def curves_figure(panel_title: str, datasets: list[str], series: list[tuple[str,
     plt.close(fig)
 
 
-def seed_band(runs: list[dict]):
-    """(iterations, mean env steps, mean score, std score) over the iterations every seed has logged."""
-    common = set(runs[0]["curve"]["iteration"])
+def seed_band(runs: list[dict], curve: str = "curve"):
+    """(iterations, mean env steps, mean online minutes, mean score, std score) over the iterations every seed has
+    logged, from each summary's ``curve``."""
+    common = set(runs[0][curve]["iteration"])
     for s in runs[1:]:
-        common &= set(s["curve"]["iteration"])
+        common &= set(s[curve]["iteration"])
     x = sorted(common)
-    ys, envs = [], []
+    ys, envs, minutes = [], [], []
     for s in runs:
-        at = {i: (y, e) for i, y, e in zip(s["curve"]["iteration"], s["curve"]["y"], s["curve"]["env_steps"])}
+        c = s[curve]
+        at = {i: (y, e, m) for i, y, e, m in zip(c["iteration"], c["y"], c["env_steps"], c["minutes"])}
         ys.append([at[i][0] for i in x])
         envs.append([at[i][1] for i in x])
-    ys, envs = np.asarray(ys, dtype=float), np.asarray(envs, dtype=float)
-    return np.asarray(x), envs.mean(0), ys.mean(0), ys.std(0)
+        minutes.append([at[i][2] for i in x])
+    ys, envs, minutes = (np.asarray(a, dtype=float) for a in (ys, envs, minutes))
+    return np.asarray(x), envs.mean(0), minutes.mean(0), ys.mean(0), ys.std(0)
 
 
 def dataset_stats_markdown(plan: Plan) -> str:
@@ -390,6 +506,13 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
         md += [blocks["table"], ""]
         if art.directions:
             md += ["The paper's direction, for each comparison above:", *[f"- {d}" for d in art.directions], ""]
+        if any(s["finished"] and s["protocol"] for runs in cells.values() for s in runs):
+            blocks["protocol"] = protocol_markdown(plan, cells)
+            blocks["budgets"], blocks["seeds"] = budget_markdown(plan, cells), per_seed_markdown(plan, cells)
+            md += ["One protocol for every score (each method's own evaluation in the native column):", "",
+                   blocks["protocol"], "", "At equal budgets (in brackets: the budget, the least every run reached; "
+                   "the online phase only, the protocol's evaluations left out of the minutes):", "",
+                   blocks["budgets"], "", "Per seed:", "", blocks["seeds"], ""]  # fmt: skip
         if any(s["finished"] and s["diag"] for runs in cells.values() for s in runs):
             blocks["diagnostics"] = diagnostics_markdown(plan, cells)
             md += [f"Diagnostics (mean over each run's last {DIAG_ITERS} iterations, then mean ± std over seeds):", "",
@@ -414,7 +537,17 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
                 reference = {d: mean_std(s["final"] for s in cells.get((d, "dt"), []) if s["finished"])[0]
                              for d in datasets if cells.get((d, "dt"))}  # fmt: skip
                 png = os.path.join(out_dir, f"{name}_{panel.name}.png")
-                curves_figure(f"{art.label} {panel.name}: {panel.title}", datasets, series, png, reference)
+                # the common protocol's score where the runs log it (the study), every run's own otherwise
+                protocol = any(r["protocol"] for _, by in series for runs in by.values() for r in runs)
+                curves_figure(
+                    f"{art.label} {panel.name}: {panel.title}",
+                    datasets,
+                    series,
+                    png,
+                    reference,
+                    PROTOCOL_METRIC if protocol else METRIC,
+                    "protocol_curve" if protocol else "curve",
+                )
                 written.append(png)
                 md += [f"![{panel.title}]({os.path.basename(png)})", ""]
         sources = sorted(

@@ -496,6 +496,43 @@ def test_report_builds_the_table_and_figures_from_run_dirs(tmp_path):
     assert len(png) == 1 and open(png[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(png[0]) > 10_000
 
 
+def test_report_scores_every_method_under_the_common_protocol_at_equal_budgets_and_per_seed(tmp_path):
+    """A study's runs log eval/protocol_score beside their own score: the report's protocol table takes start, final
+    and best from it (the native score beside), the budget table reads each run at the env steps and online minutes
+    every run reached (the protocol's evaluation seconds left out), and the per-seed table lists each run."""
+    runs_dir = str(tmp_path / "runs")
+    plan = build_plan("results", "paper", ["hopper-random-v2"], ["grpo_dt", "ppo_dt"], 1, runs_dir, check_tree=False)
+    runs = {r.method: r for r in plan.runs}
+
+    def protocol(scores, seconds):  # iteration i logs protocol score scores[i] and `seconds` of its own time
+        return lambda i: {"eval/protocol_score": scores[i], "eval/stochastic_score": scores[i] / 2,
+                          "time/updates": seconds, "time/protocol_eval": 1000.0}  # fmt: skip
+
+    fake_run(runs["grpo_dt"], [2.0, 50.0, 10.0, 20.0, 30.0], env_step=100, extra=protocol([0, 60, 20, 40, 80], 60.0))
+    fake_run(runs["ppo_dt"], [3.0, 5.0, 7.0], env_step=250, extra=protocol([0, 10, 30], 120.0))
+    for name in ("grpo_dt", "ppo_dt"):  # iteration 0 carries the protocol's start too
+        path = os.path.join(runs[name].run_dir, "metrics.jsonl")
+        rows = [json.loads(line) for line in open(path)]
+        rows[0]["eval/protocol_score"] = 1.0 if name == "grpo_dt" else 4.0
+        open(path, "w").write("".join(json.dumps(r) + "\n" for r in rows))
+    (md_path,) = write_report(plan, str(tmp_path / "out"))
+    md = open(md_path).read()
+
+    def row(table_head, label):
+        table = md[md.index(table_head) :]
+        return [c.strip() for c in next(line for line in table.splitlines() if f"| {label} |" in line).split("|")[3:-1]]
+
+    # common: start 1, final mean(20, 40, 80), best 80; sampled final mean(10, 20, 40); native 2 -> mean(20, 10, 30)
+    assert row("start (common)", "GRPO-DT") == ["1.00", "46.67", "80.00", "23.33", "2.00 → 20.00", "1"]
+    assert row("start (common)", "PPO-DT") == ["4.00", "20.00", "30.00", "10.00", "3.00 → 6.00", "1"]
+    # budgets: PPO-DT ends at 500 env steps and 4 online minutes (2 x 120 s), GRPO-DT at 400 and 4 (4 x 60 s):
+    # equal env steps 400 -> GRPO-DT's iteration 4 (80), PPO-DT's iteration 1 (10, at 250); equal minutes 4 ->
+    # both at their last; neither reached 60 minutes
+    assert row("at equal env steps", "GRPO-DT") == ["80.00 (400)", "80.00 (4 min)", "-"]
+    assert row("at equal env steps", "PPO-DT") == ["10.00 (400)", "30.00 (4 min)", "-"]
+    assert row("common: start → final", "GRPO-DT") == ["1", "1.00 → 46.67", "2.00 → 20.00", "4", "400", "4.0"]
+
+
 def test_report_fills_its_blocks_in_a_markdown_file_and_nothing_else(tmp_path):
     """`report --embed`: the copies of a table in docs/results.md and README.md are rewritten from the runs, text
     and other artefacts' blocks around them are kept; one seed shows no "± 0.00" and says it is 1 of 2."""
@@ -590,11 +627,12 @@ def test_dataset_tables_are_computed_from_the_data(tmp_path, monkeypatch):
 
 
 def test_seed_band_is_the_mean_and_std_over_seeds_at_common_iterations():
-    runs = [{"curve": {"iteration": [0, 1, 2], "env_steps": [0, 10, 20], "y": [1.0, 3.0, 5.0]}},
-            {"curve": {"iteration": [0, 1], "env_steps": [0, 30], "y": [3.0, 7.0]}}]  # fmt: skip
-    x, x_env, mean, std = seed_band(runs)
+    runs = [{"curve": {"iteration": [0, 1, 2], "env_steps": [0, 10, 20], "minutes": [0, 1, 2], "y": [1.0, 3.0, 5.0]}},
+            {"curve": {"iteration": [0, 1], "env_steps": [0, 30], "minutes": [0, 3], "y": [3.0, 7.0]}}]  # fmt: skip
+    x, x_env, x_min, mean, std = seed_band(runs)
     np.testing.assert_array_equal(x, [0, 1])
     np.testing.assert_allclose(x_env, [0, 20])
+    np.testing.assert_allclose(x_min, [0, 2])
     np.testing.assert_allclose(mean, [2.0, 5.0])
     np.testing.assert_allclose(std, [1.0, 2.0])
 
