@@ -270,8 +270,7 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)
-    # metrics.jsonl, checkpoint.pt and wandb in args.run_dir; a fixed wandb id, so a resumed run continues its curve
-    run = Run(args, counter="update", wandb_id=os.path.basename(args.run_dir).replace("/", "_"))
+    run = Run(args, counter="update")  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
     write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
 
     # ALGO LOGIC: data statistics and model

@@ -40,6 +40,7 @@ import json
 import os
 import signal
 import sys
+import uuid
 from dataclasses import asdict
 from typing import Iterable, Optional
 
@@ -297,11 +298,13 @@ class Run:
     has checked and locked the directory.
 
     ``counter``: the loop counter that numbers rows and checkpoints ("iteration"; pretrain_dt.py counts "update").
-    ``wandb_id``: a fixed wandb run id (a resumed run then continues the same wandb run); None lets wandb pick one.
+    With ``--track`` a new run draws a wandb run id and keeps it in ``wandb_id`` in the run directory; a resumed run
+    reads it back, so its rows continue the same wandb run (as they continue the same ``metrics.jsonl``).
     """
 
-    def __init__(self, args, counter: str = "iteration", wandb_id: Optional[str] = None):
-        self.args, self.counter, self.wandb_id = args, counter, wandb_id
+    def __init__(self, args, counter: str = "iteration"):
+        self.args, self.counter = args, counter
+        self.wandb_id_file = os.path.join(args.run_dir, "wandb_id")
         self.checkpoint = os.path.join(args.run_dir, "checkpoint.pt")
         self.metrics = os.path.join(args.run_dir, "metrics.jsonl")
         self.rng = None  # the script's numpy Generator, given to start: saved with every checkpoint
@@ -331,8 +334,15 @@ class Run:
         if self.args.track:
             import wandb
 
+            if ckpt is not None and os.path.exists(self.wandb_id_file):
+                with open(self.wandb_id_file) as f:
+                    run_id = f.read().strip()
+            else:  # a new run: a new wandb run (a uuid's 12 hex digits, wandb's id alphabet)
+                run_id = uuid.uuid4().hex[:12]
+                with open(self.wandb_id_file, "w") as f:
+                    f.write(run_id + "\n")
             wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, config=asdict(self.args),
-                       name=os.path.basename(self.args.run_dir), id=self.wandb_id, resume="allow",
+                       name=os.path.basename(self.args.run_dir), id=run_id, resume="allow",
                        dir=self.args.run_dir)  # fmt: skip
             self.wandb = wandb
         return start, ckpt

@@ -132,16 +132,23 @@ def test_wandb_is_used_only_with_track_and_logs_each_row_at_its_counter(tmp_path
     quiet.finish()
     assert fake.calls == [] and quiet.wandb is None
 
-    tracked = Run(Args(str(tmp_path / "b"), track=True, wandb_entity="team"), counter="update", wandb_id="b")
+    tracked = Run(Args(str(tmp_path / "b"), track=True, wandb_entity="team"), counter="update")
     tracked.start(np.random.default_rng(0), "cpu")
     tracked.log({"update": 5, "train/nll": 0.25})
+    tracked.save(5, tiny_model())
     tracked.log({"update": 10, "train/nll": 0.125})
     tracked.finish()
     (_, init), *rest = fake.calls
-    assert init["project"] == "puredt" and init["entity"] == "team" and init["id"] == "b" and init["name"] == "b"
+    assert init["project"] == "puredt" and init["entity"] == "team" and init["name"] == "b"
     assert init["config"]["run_dir"] == str(tmp_path / "b") and init["dir"] == str(tmp_path / "b")
     assert rest == [("log", 5, {"update": 5, "train/nll": 0.25}), ("log", 10, {"update": 10, "train/nll": 0.125}),
                     ("finish",)]  # fmt: skip
+    # a resumed run continues the same wandb run; a new run in the same directory (no --resume) gets a new one
+    fake.calls.clear()
+    Run(Args(str(tmp_path / "b"), track=True, resume=True), counter="update").start(np.random.default_rng(0), "cpu")
+    Run(Args(str(tmp_path / "b"), track=True), counter="update").start(np.random.default_rng(0), "cpu")
+    (_, resumed), (_, fresh) = fake.calls
+    assert resumed["id"] == init["id"] and fresh["id"] != init["id"] and len(fresh["id"]) == 12
 
 
 class RecordImports:
