@@ -11,13 +11,12 @@ The functions appear in the order the run calls them:
   1. line 2: N_full full trajectories with the stochastic policy at g_online into a FIFO replay of 32 (run_episodes; no
      hindsight relabeling, no resets); they join the critic's offline-seeded replay and the critic trains on it
      (critic_updates: target policy smoothing, clipped double Q, Polyak targets, a' from a Polyak copy of the DT);
-  2. lines 3-5: 16 trajectories with p(tau) proportional to |tau|, K = 4 points in each by active sampling
-     (choose_points);
-  3. line 6 without the reset: G actions at each point, R(a_i) = min(Q1, Q2)(s, a_i) (q_scored_groups);
-  4. lines 7-8: Eq. (normalization), the Delta_r filter, a FIFO of 2048 one-step sub-trajectories (push_groups);
-  5. line 10: GRPO updates, Eq. (grpo_advantage) (one step, so the sequence-level ratio is the token ratio), PPO
+  2. lines 3-6 without the reset: 16 trajectories with p(tau) proportional to |tau|, K = 4 points in each by active
+     sampling (choose_points), G actions at each point, R(a_i) = min(Q1, Q2)(s, a_i) (q_scored_groups);
+  3. lines 7-8: Eq. (normalization), the Delta_r filter, a FIFO of 2048 one-step sub-trajectories (push_groups);
+  4. line 10: GRPO updates, Eq. (grpo_advantage) (one step, so the sequence-level ratio is the token ratio), PPO
      clipping, -beta KL(pi || pi_ref) and an adaptive entropy bonus kappa * H with H >= -dim(A) (policy_updates);
-  6. evaluation with the mean action (evaluate; --protocol-* and --eval-stochastic add the study's, common/evaluation).
+  5. evaluation with the mean action (evaluate_policy; --protocol-* and --eval-stochastic add the study's).
 
 Implementation details with where each comes from: docs/q_grpo_dt.md.
 
@@ -49,10 +48,11 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import check_dataset_file, download_d4rl, load_trajectories, returns_to_go
 from common.envs import DatasetError, get_spec, transform_reward
+from common.episodes import Episodes
 from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
 from common.model import (
     FORWARD_CHUNK,
-    ContextWindow,
+    DecisionTransformer,
     action_variance,
     build_optimizer,
     policy_on_windows,
@@ -62,7 +62,7 @@ from common.model import (
     tanh_gaussian_mean_action,
     tanh_gaussian_sample,
 )
-from common.presets import GRPO_DT, N_FULL
+from common.presets import GRPO_DT, N_FULL, ODT_TD3
 from common.pretrain_cache import pretrained_checkpoint
 from common.runs import (
     Run,
@@ -73,7 +73,6 @@ from common.runs import (
     prepare_run_dir,
     write_config,
 )
-from common.state import BatchEnv
 from common.td3 import TwinCritic, polyak_update, td3_target
 from common.video import record_episode
 
@@ -84,19 +83,16 @@ from common.video import record_episode
 # it keeps the table's value (a margin on Q values here); the run logs the kept fraction (sub/kept_fraction).
 PRESETS = GRPO_DT
 PRESET_UNUSED = ("c_offline", "l_traj", "l_eval", "gamma", "learning_rate", "kappa_init")
-# ODT+TD3's critic conventions (Yan et al.'s ODT+TD3 code, main.py), per benchmark group.
-CRITIC_LR = {"mujoco": 1e-3, "adroit": 2e-4, "antmaze": 2e-4}
-CRITIC_GAMMA = {"mujoco": 0.99, "adroit": 0.99, "antmaze": 0.998}
-CRITIC_LAYER_NORM = {"mujoco": False, "adroit": True, "antmaze": True}  # parameter-free, hidden layers
-# Critic pretraining on the offline data (decision, docs/q_grpo_dt.md): as many critic updates as ODT+TD3
-# makes during its pretraining, --num_updates_per_pretrain_iter x --max_pretrain_iters x
-# --num_actor_update_interval of Yan et al.'s readme commands: hopper and ant 5000 x 2, walker2d 10000 x 2,
-# Adroit 40000 x 1, AntMaze 5000 x 40 x 1.
-CRITIC_PRETRAIN_STEPS = {"hopper": 10_000, "walker2d": 20_000, "ant": 10_000, "door": 40_000, "hammer": 40_000,
-                         "pen": 40_000, "antmaze": 200_000}  # fmt: skip
-# The critic's transition replay, in trajectories, seeded with the highest-return offline ones: ODT+TD3's
-# --replay_size (1000 default; 5000 in its Adroit commands, 2000 in its AntMaze ones).
-CRITIC_REPLAY_SIZE = {"mujoco": 1000, "adroit": 5000, "antmaze": 2000}
+# The critic's presets are ODT+TD3's (the paper's appendix: the critic "largely follows" Yan et al.'s ODT+TD3), from
+# its per-dataset table (common/presets.py): learning rate, discount, and the size of the transition replay in
+# trajectories, seeded with the highest-return offline ones. Critic pretraining on the offline data (decision,
+# docs/q_grpo_dt.md): as many critic updates as ODT+TD3 makes in its pretraining, its actor updates there x the
+# critic updates per actor update (hopper 5000 x 2, walker2d 10000 x 2, Adroit 40000 x 1, AntMaze 200000 x 1).
+CRITIC_PRESETS = {name: {"critic_lr": row["critic_lr"], "critic_gamma": row["gamma"],
+                         "critic_replay_size": row["replay_size"],
+                         "critic_pretrain_steps": row["pretrain_updates"] * row["actor_update_interval"]}
+                  for name, row in ODT_TD3.items()}  # fmt: skip
+CRITIC_LAYER_NORM = {"mujoco": False, "adroit": True, "antmaze": True}  # parameter-free, hidden layers (ODT+TD3's)
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
 # Bound on |log w| before exp, as grpo_dt.py and ppo_dt.py bound theirs (see grpo_dt.py's LOG_RATIO_BOUND): the
@@ -245,20 +241,10 @@ class Args:
 
 def resolve(args: Args) -> Args:
     """Fill every preset field the user left unset (the result is printed and logged)."""
-    spec = get_spec(args.env_id)
-    for key, value in PRESETS[args.env_id].items():
+    presets = {**PRESETS[args.env_id], **CRITIC_PRESETS[args.env_id], "n_full": N_FULL[get_spec(args.env_id).domain]}
+    for key, value in presets.items():
         if key not in PRESET_UNUSED and getattr(args, key) is None:
             setattr(args, key, value)
-    if args.n_full is None:
-        args.n_full = N_FULL[spec.domain]
-    if args.critic_lr is None:
-        args.critic_lr = CRITIC_LR[spec.domain]
-    if args.critic_gamma is None:
-        args.critic_gamma = CRITIC_GAMMA[spec.domain]
-    if args.critic_pretrain_steps is None:
-        args.critic_pretrain_steps = CRITIC_PRETRAIN_STEPS[spec.family]
-    if args.critic_replay_size is None:
-        args.critic_replay_size = CRITIC_REPLAY_SIZE[spec.domain]
     if args.run_dir is None:
         args.run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}")
     return args
@@ -295,6 +281,65 @@ def offline_dataset_path(dataset_path: Optional[str], dataset_source: Optional[s
             if os.path.isfile(path):
                 return path
     return None
+
+
+# ALGO LOGIC: what trains: the policy and pi_ref (GRPO), the twin critic and TD3's Polyak copies, their optimisers
+
+
+@dataclass
+class Nets:
+    """The networks of a run with their optimisers (``build_nets``), each in the checkpoint (``CHECKPOINT_PARTS``)."""
+
+    model: DecisionTransformer  # pi_theta, the pretrained DT being finetuned
+    ref_model: DecisionTransformer  # pi_ref of the KL term, refreshed every ref_update_every updates
+    optimizer: torch.optim.Optimizer  # LAMB; Adam on biases and LayerNorm
+    kappa_optimizer: torch.optim.Optimizer  # Adam on log kappa
+    critic: TwinCritic
+    critic_target: TwinCritic
+    policy_target: DecisionTransformer  # TD3's Polyak copy of the actor: its mean action is a' at s'
+    critic_optimizer: torch.optim.Optimizer  # AdamW
+
+
+CHECKPOINT_PARTS = {"ref_model_state": "ref_model", "policy_target_state": "policy_target", "critic_state": "critic",
+                    "critic_target_state": "critic_target", "optimizer": "optimizer",
+                    "kappa_optimizer": "kappa_optimizer", "critic_optimizer": "critic_optimizer"}  # fmt: skip
+"""checkpoint key -> the ``Nets`` field whose state_dict it holds (the policy's own weights are model_state)"""
+
+
+def make_critic(env_id: str, hidden: int) -> TwinCritic:
+    """The twin critic of a dataset: LayerNorm off on MuJoCo, on on Adroit and AntMaze."""
+    spec = get_spec(env_id)
+    return TwinCritic(spec.obs_dim, spec.act_dim, hidden, CRITIC_LAYER_NORM[spec.domain])
+
+
+def build_nets(model, args: Args, device) -> Nets:
+    """The pretrained DT with dropout off and kappa at kappa_init, its optimisers, pi_ref, the critic side."""
+    model.set_dropout(0.0)  # paper: dropout disabled in finetuning
+    with torch.no_grad():
+        model.log_temperature.fill_(np.log(args.kappa_init))  # paper appendix, Q-guided: kappa_init 1e-2
+    optimizer = build_optimizer(model, args.learning_rate, args.weight_decay)
+    kappa_optimizer = torch.optim.Adam([model.log_temperature], lr=args.kappa_lr)
+    ref_model = copy.deepcopy(model).requires_grad_(False)
+    policy_target = copy.deepcopy(model).requires_grad_(False)
+    critic = make_critic(args.env_id, args.critic_hidden).to(device)
+    critic_target = copy.deepcopy(critic).requires_grad_(False)
+    critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=args.critic_weight_decay)
+    return Nets(model, ref_model, optimizer, kappa_optimizer, critic, critic_target, policy_target, critic_optimizer)
+
+
+def nets_state(nets: Nets) -> dict:
+    """The checkpoint's entries for ``nets`` beside the policy's weights."""
+    return {key: getattr(nets, field).state_dict() for key, field in CHECKPOINT_PARTS.items()}
+
+
+def load_nets(nets: Nets, ck: dict, args: Args) -> None:
+    """Restore ``nets`` from a checkpoint, with this run's learning rates, not the saved ones."""
+    nets.model.load_state_dict(ck["model_state"])
+    for key, field in CHECKPOINT_PARTS.items():
+        getattr(nets, field).load_state_dict(ck[key])
+    apply_learning_rate(nets.optimizer, args.learning_rate)
+    apply_learning_rate(nets.kappa_optimizer, args.kappa_lr)
+    apply_learning_rate(nets.critic_optimizer, args.critic_lr)
 
 
 # ALGO LOGIC: before line 1, the critic learns the pretrained DT's Q-function on the offline data (docs/q_grpo_dt.md
@@ -402,12 +447,6 @@ def next_mean_actions(policy, flat: dict, idx: np.ndarray, context: int, device)
     return tanh_gaussian_mean_action(mu)
 
 
-def make_critic(env_id: str, hidden: int) -> TwinCritic:
-    """The twin critic of a dataset: LayerNorm off on MuJoCo, on on Adroit and AntMaze."""
-    spec = get_spec(env_id)
-    return TwinCritic(spec.obs_dim, spec.act_dim, hidden, CRITIC_LAYER_NORM[spec.domain])
-
-
 def critic_step(critic, critic_target, critic_optimizer, batch: dict, gamma: float, policy_noise: float,
                 noise_clip: float, noise: Optional[torch.Tensor] = None,
                 where: str = "a critic step") -> dict:  # fmt: skip
@@ -429,34 +468,50 @@ def critic_step(critic, critic_target, critic_optimizer, batch: dict, gamma: flo
             "target_mean": y.mean().item(), "y": y}  # fmt: skip
 
 
-def pretrain_critic(critic, critic_target, critic_optimizer, policy, flat: dict, steps: int, batch_size: int,
-                    context: int, gamma: float, policy_noise: float, noise_clip: float, tau: float, rng,
-                    device) -> dict:  # fmt: skip
-    """Train the critic on the offline transitions before finetuning, the pretrained DT as TD3's target policy.
+def critic_steps(nets: Nets, flat: dict, n_steps: int, args: Args, rng, device, where: str, done: int,
+                 fixed_next_action: Optional[torch.Tensor] = None) -> dict[str, list]:  # fmt: skip
+    """n_steps TD3 steps (``critic_step``) on transitions drawn uniformly from ``flat``, each followed by the targets.
 
-    As ODT+TD3 trains its critic during pretraining (Yan et al.'s code, main.py). The DT does not change
-    here, so its Polyak copy equals it and its mean action at every s' is computed once, in chunks;
-    the steps are then ``critic_step`` with the target critic's Polyak update. Returns the mean
-    losses of the last 10% of the steps.
+    a' is the policy target's mean action on the window that ends at s', and both the target critic and the policy
+    target follow each step; with ``fixed_next_action`` [N, act] (a' of every transition of a policy that does not
+    change) only the target critic does. Step k is named f"{where} {done + k}". Returns each step's losses and means.
     """
-    n = len(flat["rows"])
-    policy.eval()
-    next_action = torch.cat([next_mean_actions(policy, flat, np.arange(i, min(i + FORWARD_CHUNK, n)), context, device)
-                             for i in range(0, n, FORWARD_CHUNK)])  # [N, act]  # fmt: skip
-    critic.train()
-    tail = {"q1_loss": [], "q2_loss": [], "q_mean": [], "target_mean": []}
-    for step in range(steps):
-        idx = rng.integers(n, size=batch_size)
+    stats = {"q1_loss": [], "q2_loss": [], "q_mean": [], "target_mean": []}
+    nets.critic.train()
+    for step in range(n_steps):
+        idx = rng.integers(len(flat["rows"]), size=args.critic_batch)
         batch = transition_batch(flat, idx, device)
-        batch["next_mean_action"] = next_action[torch.as_tensor(idx, device=device)]
-        out = critic_step(critic, critic_target, critic_optimizer, batch, gamma, policy_noise, noise_clip,
-                          where=f"critic pretraining step {step + 1}")  # fmt: skip
-        polyak_update(critic_target, critic, tau, lerp=False)
-        if step >= steps - max(steps // 10, 1):
-            for k in tail:
-                tail[k].append(out[k])
-    critic.eval()
-    return {f"critic_pretrain/{k}": float(np.mean(v)) for k, v in tail.items() if v}
+        if fixed_next_action is None:
+            batch["next_mean_action"] = next_mean_actions(nets.policy_target, flat, idx, args.c_online, device)
+        else:
+            batch["next_mean_action"] = fixed_next_action[torch.as_tensor(idx, device=device)]
+        out = critic_step(nets.critic, nets.critic_target, nets.critic_optimizer, batch, args.critic_gamma,
+                          args.policy_noise, args.noise_clip, where=f"{where} {done + step + 1}")  # fmt: skip
+        polyak_update(nets.critic_target, nets.critic, args.tau, lerp=False)
+        if fixed_next_action is None:
+            polyak_update(nets.policy_target, nets.model, args.tau, lerp=False)
+        for key in stats:
+            stats[key].append(out[key])
+    nets.critic.eval()
+    return stats
+
+
+def pretrain_critic(nets: Nets, flat: dict, args: Args, rng, device) -> dict:
+    """critic_pretrain_steps TD3 steps on the offline transitions, the pretrained DT as the target policy.
+
+    As ODT+TD3 trains its critic during pretraining (Yan et al.'s code, main.py). The DT does not change here, so its
+    Polyak copy equals it: its mean action at every s' is computed once, in chunks. Returns the mean losses of the
+    last 10% of the steps (critic_pretrain/*).
+    """
+    n, steps = len(flat["rows"]), args.critic_pretrain_steps
+    if steps == 0:
+        return {}
+    nets.model.eval()
+    next_action = torch.cat([next_mean_actions(nets.model, flat, np.arange(i, min(i + FORWARD_CHUNK, n)), args.c_online,
+                                               device) for i in range(0, n, FORWARD_CHUNK)])  # [N, act]  # fmt: skip
+    stats = critic_steps(nets, flat, steps, args, rng, device, "critic pretraining step", 0, next_action)
+    tail = max(steps // 10, 1)
+    return {f"critic_pretrain/{k}": float(np.mean(v[-tail:])) for k, v in stats.items()}
 
 
 # ALGO LOGIC: Algorithm 1 line 2, full trajectories with the current stochastic policy (no relabeling, no resets)
@@ -472,34 +527,27 @@ def run_episodes(model, env_id, n, seed, g_online, context, state_mean, state_st
     TD target's s' there); whether the episode terminated (not truncated); return and length.
     """
     model.eval()
-    envs = BatchEnv(env_id, n)
-    obs = envs.reset(seed)
-    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n, float(g_online))
-    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
+    eps = Episodes(env_id, n, context, g_online, state_mean, state_std, rtg_scale, device, seed)
     steps = [{"windows": [], "rtg": [], "actions": [], "rewards": []} for _ in range(n)]
     final_window, terminal = [None] * n, np.zeros(n, dtype=bool)
     env_steps = 0
-    while envs.alive.any():
-        alive = np.flatnonzero(envs.alive)
-        rows = window.get_rows(alive)  # the context the policy sees at this step
-        action = window.act(model, deterministic=deterministic, amp=bf16)[0].cpu().numpy()
-        window.push_action(alive, action[alive])
+    while eps.alive.any():
+        alive = np.flatnonzero(eps.alive)
+        rows = eps.window.get_rows(alive)  # the context the policy sees at this step
+        action = eps.window.act(model, deterministic=deterministic, amp=bf16)[0].cpu().numpy()
         for k, i in enumerate(alive):
             steps[i]["windows"].append({key: v[k] for key, v in rows.items()})
-            steps[i]["rtg"].append(rtg[i])
+            steps[i]["rtg"].append(eps.rtg[i])
             steps[i]["actions"].append(action[i])
-        obs, reward, terminated, _ = envs.step(action)  # finished environments are not stepped
+        # every stepped row rolls on, also the ones that just ended: their rolled window is s' there
+        _, _, reward, terminated, _ = eps.step(action, roll_ended=True)
         env_steps += len(alive)
-        rtg[alive] -= reward[alive]
         for i in alive:
             steps[i]["rewards"].append(reward[i])
-        # every stepped row rolls on, also the ones that just ended: their rolled window is s' there
-        window.push_step(alive, (obs[alive] - state_mean) / state_std, rtg[alive] * rtg_scale)
-        for i in alive[~envs.alive[alive]]:
-            final_window[i] = {key: v[0] for key, v in window.get_rows([i]).items()}
+        for i in alive[~eps.alive[alive]]:
+            final_window[i] = {key: v[0] for key, v in eps.window.get_rows([i]).items()}
             terminal[i] = terminated[i]
-    envs.close()
+    eps.close()
     episodes = []
     for i in range(n):
         rec = steps[i]
@@ -528,30 +576,16 @@ def episode_record(episode: dict, family: str) -> dict:
 # ALGO LOGIC: the critic follows the replay each iteration (TD3), so that Q_phi_t scores the current policy's actions
 
 
-def critic_updates(critic, critic_target, critic_optimizer, policy_target, policy, critic_replay: list[dict],
-                   steps: int, batch_size: int, context: int, gamma: float, policy_noise: float, noise_clip: float,
-                   tau: float, rng, device, where: str, done: int) -> dict:  # fmt: skip
-    """``steps`` TD3 steps on the critic's replay; ``done`` steps came before them in the run, ``where`` says when.
+def critic_updates(nets: Nets, critic_replay: list[dict], args: Args, rng, device, iteration: int, done: int) -> dict:
+    """critic_steps TD3 steps on the critic's replay (``done`` steps came before them in the run): critic/* means.
 
-    a' is the mean action of the Polyak copy of the DT on the window that ends at s' (the next step's window). After
-    each step both targets follow (docs/q_grpo_dt.md item 7: at the critic's step rate). Returns critic/* means.
+    a' is the mean action of the Polyak copy of the DT on the window that ends at s' (the next step's window); both
+    targets follow each step (docs/q_grpo_dt.md item 7: at the critic's step rate).
     """
     flat = flatten_records(critic_replay)
-    n_trans = len(flat["rows"])
-    crit = {"q1_loss": [], "q2_loss": [], "q_mean": [], "target_mean": []}
-    critic.train()
-    for step in range(steps):
-        idx = rng.integers(n_trans, size=batch_size)
-        batch = transition_batch(flat, idx, device)
-        batch["next_mean_action"] = next_mean_actions(policy_target, flat, idx, context, device)
-        out = critic_step(critic, critic_target, critic_optimizer, batch, gamma, policy_noise, noise_clip,
-                          where=f"{where}, critic step {done + step + 1}")  # fmt: skip
-        polyak_update(critic_target, critic, tau, lerp=False)
-        polyak_update(policy_target, policy, tau, lerp=False)
-        for key in crit:
-            crit[key].append(out[key])
-    critic.eval()
-    return {**{f"critic/{k}": float(np.mean(v)) for k, v in crit.items() if v}, "critic/replay_transitions": n_trans}
+    stats = critic_steps(nets, flat, args.critic_steps, args, rng, device, f"iteration {iteration}, critic step", done)
+    return {**{f"critic/{k}": float(np.mean(v)) for k, v in stats.items() if v},
+            "critic/replay_transitions": len(flat["rows"])}  # fmt: skip
 
 
 # ALGO LOGIC: Algorithm 1 lines 3-5, the (state, RTG) points: trajectories by length, points by action variance
@@ -624,6 +658,13 @@ def q_scored_groups(model, critic, windows: dict, group_size: int, q_score: str)
     }
 
 
+def scored_groups(model, critic, replay: list[dict], args: Args, rng, device) -> dict:
+    """Lines 3-6 of an iteration: ``choose_points`` in the replay, then ``q_scored_groups`` at their windows."""
+    model.eval()
+    points = choose_points(model, replay, args.n_traj_sample, args.n_score_points, rng, args.point_sampling, device)
+    return q_scored_groups(model, critic, point_windows(points, replay, device), args.group_size, args.q_score)
+
+
 # ALGO LOGIC: lines 7-8, the group advantages (Eq. normalization), the Delta_r filter and the sub-trajectory FIFO;
 # group_advantages, active_sampling_probs, append_fifo and clipped_objective are grpo_dt.py's, copied so that this
 # script reads alone (tests/test_common_pieces.py holds the copies equal)
@@ -672,12 +713,14 @@ def push_groups(sub_buffer: Optional[dict], groups: dict, delta_r: float, capaci
     }  # fmt: skip
 
 
-def probe_groups(model, critic, offline_flat: dict, n_points: int, context: int, group_size: int, q_score: str,
-                 delta_r: float, rng, device) -> dict:  # fmt: skip
-    """Row 0's sub/* statistics: lines 6-7 on groups the pretrained critic scores at n_points offline points."""
+def probe_groups(model, critic, offline_flat: dict, args: Args, rng, device) -> dict:
+    """Row 0's sub/* statistics: lines 6-7 on groups the pretrained critic scores at as many offline points as an
+    iteration scores (n_traj_sample x n_score_points)."""
+    n_points = args.n_traj_sample * args.n_score_points
     probe = offline_flat["rows"][rng.integers(len(offline_flat["rows"]), size=n_points)]
-    q = q_scored_groups(model, critic, gather_windows(offline_flat, probe, context, device), group_size, q_score)["q"]
-    _, keep = group_advantages(q, delta_r)
+    windows = gather_windows(offline_flat, probe, args.c_online, device)
+    q = q_scored_groups(model, critic, windows, args.group_size, args.q_score)["q"]
+    _, keep = group_advantages(q, args.delta_r)
     return {"sub/kept_fraction": float(keep.mean()), "sub/q_mean": float(q.mean()),
             "sub/q_group_std": float(q.std(1, ddof=1).mean())}  # fmt: skip
 
@@ -734,25 +777,25 @@ def grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
             "surrogate": surrogate.item()}  # fmt: skip
 
 
-def policy_updates(model, ref_model, optimizer, kappa_optimizer, sub_buffer: Optional[dict], n_updates: int,
-                   n_batch: int, clip_eps: float, kl_beta: float, target_entropy: float, grad_clip: float,
-                   ref_update_every: int, rng, device, where: str, done: int) -> tuple[dict, int]:  # fmt: skip
+def policy_updates(nets: Nets, sub_buffer: Optional[dict], args: Args, target_entropy: float, rng, device,
+                   iteration: int, done: int) -> tuple[dict, int]:  # fmt: skip
     """Line 10: n_updates steps, each on n_batch entries drawn uniformly without replacement from the buffer.
 
     pi_ref <- pi after every ref_update_every-th update of the run (paper section 2; ``done`` updates before these).
     Returns the train/* means and the run's update count.
     """
-    model.train()  # dropout is 0, so train() and eval() compute the same function
+    nets.model.train()  # dropout is 0, so train() and eval() compute the same function
     upd: dict[str, list] = {}
-    for _ in range(n_updates if sub_buffer is not None else 0):
+    for _ in range(args.n_updates if sub_buffer is not None else 0):
         size = sub_buffer["advantage"].shape[0]
-        idx = torch.as_tensor(rng.choice(size, size=min(n_batch, size), replace=False), device=device)
+        idx = torch.as_tensor(rng.choice(size, size=min(args.n_batch, size), replace=False), device=device)
         batch = {k: v[idx] for k, v in sub_buffer.items()}
-        out = grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch, clip_eps, kl_beta, target_entropy,
-                               grad_clip, where=f"{where}, update {done + 1}")  # fmt: skip
+        out = grpo_policy_step(nets.model, nets.ref_model, nets.optimizer, nets.kappa_optimizer, batch, args.clip_eps,
+                               args.kl_beta, target_entropy, args.grad_clip,
+                               where=f"iteration {iteration}, update {done + 1}")  # fmt: skip
         done += 1
-        if done % ref_update_every == 0:  # the slow reference
-            ref_model.load_state_dict(model.state_dict())
+        if done % args.ref_update_every == 0:  # the slow reference
+            nets.ref_model.load_state_dict(nets.model.state_dict())
         for key, val in out.items():
             upd.setdefault(key, []).append(val)
     return {f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v}, done
@@ -769,15 +812,35 @@ def divergence_bounds(stats: dict, target_entropy: float) -> dict:
 # ALGO LOGIC: evaluation after each iteration's updates (mean action at g_online, c_online)
 
 
-def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
-             bf16: bool = False) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """n_episodes with the mean action through the rollouts' own ``run_episodes``: raw returns [n], lengths [n].
+def evaluate_policy(model, args: Args, spec, state_mean, state_std, device, where: str) -> dict:
+    """The logged evaluation: eval_episodes with the mean action at (g_online, c_online) from seeds seed +
+    EVAL_SEED_OFFSET, ..., through the rollouts' own ``run_episodes`` (common.evaluation.evaluate's protocol;
+    tests/test_common_pieces.py holds the two equal)."""
+    episodes, _ = run_episodes(model, args.env_id, args.eval_episodes, args.seed + EVAL_SEED_OFFSET, args.g_online,
+                               args.c_online, state_mean, state_std, args.rtg_scale, device, deterministic=True,
+                               bf16=args.bf16)  # fmt: skip
+    returns = np.array([e["return"] for e in episodes])
+    check_finite(where, eval_return=returns)  # nothing non-finite is logged
+    score = spec.normalized_score(returns)
+    return {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
+            "eval/return": float(returns.mean())}  # fmt: skip
 
-    common.evaluation.evaluate's protocol (tests/test_common_pieces.py holds the two equal).
-    """
-    episodes, _ = run_episodes(model, env_id, n_episodes, seed, target_return, context, state_mean, state_std,
-                               rtg_scale, device, deterministic=True, bf16=bf16)  # fmt: skip
-    return np.array([e["return"] for e in episodes]), np.array([e["length"] for e in episodes])
+
+def protocol_metrics(model, args: Args, spec, state_mean, state_std, device, iteration: int) -> dict:
+    """The study's protocol (common/evaluation.py), {} without its flags: the mean action at (protocol_context,
+    protocol_rtg) and the sampled policy at (c_online, g_online), on the native evaluation's episode seeds."""
+    stochastic = (args.c_online, args.g_online) if args.eval_stochastic else None
+    return protocol_evaluations(model, args.env_id, spec.normalized_score, args.eval_episodes,
+                                args.seed + EVAL_SEED_OFFSET, iteration, state_mean, state_std, args.rtg_scale, device,
+                                args.protocol_context, args.protocol_rtg, stochastic, bf16=args.bf16)  # fmt: skip
+
+
+def capture_video(model, args: Args, state_mean, state_std, device) -> None:
+    """--capture-video: the first evaluation episode of the final policy, rendered offscreen, as videos/final.gif."""
+    video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.g_online,
+                           args.c_online, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
+                           device)  # fmt: skip
+    print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
 
 
 if __name__ == "__main__":
@@ -808,7 +871,7 @@ if __name__ == "__main__":
     rng = np.random.default_rng(args.seed)
     run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
 
-    # ALGO LOGIC: the pretrained policy, its targets, the critic, optimizers
+    # ALGO LOGIC: the pretrained policy, pi_ref, the critic and TD3's targets, their optimizers
     model, pre = load_checkpoint(ckpt_file, device)
     if pre["dataset"] != args.env_id:
         sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
@@ -819,80 +882,43 @@ if __name__ == "__main__":
     state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
     state_std = np.asarray(pre["state_std"], dtype=np.float32)
     args.rtg_scale = float(pre["rtg_scale"])
-    model.set_dropout(0.0)  # paper: dropout disabled in finetuning
-    with torch.no_grad():
-        model.log_temperature.fill_(np.log(args.kappa_init))  # paper appendix, Q-guided: kappa_init 1e-2
-    optimizer = build_optimizer(model, args.learning_rate, args.weight_decay)  # LAMB; Adam on biases and LayerNorm
-    kappa_optimizer = torch.optim.Adam([model.log_temperature], lr=args.kappa_lr)
-    ref_model = copy.deepcopy(model).requires_grad_(False)  # pi_ref, refreshed every ref_update_every updates
-    policy_target = copy.deepcopy(model).requires_grad_(False)  # TD3's Polyak copy of the actor
-    critic = make_critic(args.env_id, args.critic_hidden).to(device)
-    critic_target = copy.deepcopy(critic).requires_grad_(False)
-    critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=args.critic_weight_decay)
+    nets = build_nets(model, args, device)
     target_entropy = -float(spec.act_dim)  # rho = -dim(A)
     print("resolved config:", json.dumps(asdict(args)))
     write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
     print(f"offline data for the critic: {offline_source}")
 
+    # the critic's FIFO of transitions, in trajectories, seeded with the best offline ones (ODT+TD3's replay)
+    records = offline_records(offline, state_mean, state_std, args.rtg_scale, spec.family)
+    critic_replay = seed_critic_replay(records, args.critic_replay_size)
+    offline_flat = flatten_records(records)  # the critic's pretraining data
+    del offline, records
     replay: list[dict] = []  # FIFO of full online trajectories (the GRPO side's points)
     sub_buffer: Optional[dict] = None  # FIFO of one-step sub-trajectories
-    # the critic's FIFO of transitions, in trajectories, seeded with the best offline ones (ODT+TD3's replay)
-    critic_replay = seed_critic_replay(offline_records(offline, state_mean, state_std, args.rtg_scale, spec.family),
-                                       args.critic_replay_size)  # fmt: skip
-    offline_flat = flatten_records(offline_records(offline, state_mean, state_std, args.rtg_scale, spec.family))
-    del offline
     env_steps, n_policy_updates, n_critic_updates = 0, 0, 0
 
     # TRY NOT TO MODIFY: resume (buffers, critic, targets, optimizers, RNG and counters included)
-    resumed = {"ref_model_state": ref_model, "policy_target_state": policy_target, "critic_state": critic,
-               "critic_target_state": critic_target, "optimizer": optimizer, "kappa_optimizer": kappa_optimizer,
-               "critic_optimizer": critic_optimizer}  # fmt: skip
     start_iter, ck = run.start(rng, device)
     if ck is not None:
-        model.load_state_dict(ck["model_state"])
-        for key, obj in resumed.items():
-            obj.load_state_dict(ck[key])
-        apply_learning_rate(optimizer, args.learning_rate)  # this run's rates, not the saved ones
-        apply_learning_rate(kappa_optimizer, args.kappa_lr)
-        apply_learning_rate(critic_optimizer, args.critic_lr)
+        load_nets(nets, ck, args)
         replay, sub_buffer, critic_replay = ck["replay"], ck["sub_buffer"], ck["critic_replay"]
         env_steps, n_policy_updates, n_critic_updates = ck["env_steps"], ck["n_policy_updates"], ck["n_critic_updates"]
 
-    def native_evaluation(iteration: int) -> np.ndarray:
-        """eval_episodes with the mean action at (c_online, g_online); the raw returns, checked finite."""
-        returns, _ = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
-                              state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
-        check_finite(f"iteration {iteration}", eval_return=returns)  # nothing non-finite is logged
-        return returns
-
-    def protocol(iteration: int) -> dict:
-        """The study's evaluations, {} unless asked for: the native episodes' seeds, no training RNG drawn from."""
-        return protocol_evaluations(model, args.env_id, spec.normalized_score, args.eval_episodes,
-                                    args.seed + EVAL_SEED_OFFSET, iteration, state_mean, state_std, args.rtg_scale,
-                                    device, args.protocol_context, args.protocol_rtg,
-                                    (args.c_online, args.g_online) if args.eval_stochastic else None,
-                                    bf16=args.bf16)  # fmt: skip
-
-    if start_iter == 0:  # the pretrained policy's score, the critic pretrained on the offline data
-        returns = native_evaluation(0)
-        score = float(spec.normalized_score(returns).mean())
-        print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
+    if start_iter == 0:  # row 0: the pretrained policy's score, the critic pretrained on the offline data
+        evaluation = evaluate_policy(model, args, spec, state_mean, state_std, device, "iteration 0")
+        print(f"pretrained policy: normalized score {evaluation['eval/normalized_score']:.2f}, "
+              f"return {evaluation['eval/return']:.1f}")  # fmt: skip
         # ALGO LOGIC: the critic learns the pretrained DT's Q on the offline data first (docs/q_grpo_dt.md item 15)
         t0 = time.time()
-        row0 = {}
-        if args.critic_pretrain_steps > 0:
-            row0 = pretrain_critic(critic, critic_target, critic_optimizer, model, offline_flat,
-                                   args.critic_pretrain_steps, args.critic_batch, args.c_online, args.critic_gamma,
-                                   args.policy_noise, args.noise_clip, args.tau, rng, device)  # fmt: skip
+        critic_stats = pretrain_critic(nets, offline_flat, args, rng, device)
         n_critic_updates += args.critic_pretrain_steps
-        row0.update(probe_groups(model, critic, offline_flat, args.n_traj_sample * args.n_score_points, args.c_online,
-                                 args.group_size, args.q_score, args.delta_r, rng, device))  # fmt: skip
-        row0["time/critic_pretrain"] = time.time() - t0
+        critic_stats.update(probe_groups(model, nets.critic, offline_flat, args, rng, device))
+        critic_stats["time/critic_pretrain"] = time.time() - t0
         print(f"critic pretrained on the offline data ({args.critic_pretrain_steps} steps, {time.time() - t0:.0f}s): "
-              + "  ".join(f"{k} {v:.4f}" for k, v in row0.items()))  # fmt: skip
-        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean()),
-                 **row0, **protocol(0)})  # fmt: skip
+              + "  ".join(f"{k} {v:.4f}" for k, v in critic_stats.items()))  # fmt: skip
+        run.log({"iteration": 0, "env_steps": 0, **evaluation, **critic_stats,
+                 **protocol_metrics(model, args, spec, state_mean, state_std, device, 0)})  # fmt: skip
     del offline_flat
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -910,55 +936,46 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: the TD3 critic on its replay: offline trajectories first, the online ones pushed after them
         t0 = time.time()
-        critic_replay = (critic_replay + [episode_record(e, spec.family) for e in new_trajs])[
-            -args.critic_replay_size :
-        ]
-        stats.update(critic_updates(critic, critic_target, critic_optimizer, policy_target, model, critic_replay,
-                                    args.critic_steps, args.critic_batch, args.c_online, args.critic_gamma,
-                                    args.policy_noise, args.noise_clip, args.tau, rng, device, f"iteration {iteration}",
-                                    n_critic_updates))  # fmt: skip
+        online = [episode_record(e, spec.family) for e in new_trajs]
+        critic_replay = (critic_replay + online)[-args.critic_replay_size :]
+        stats.update(critic_updates(nets, critic_replay, args, rng, device, iteration, n_critic_updates))
         n_critic_updates += args.critic_steps
         times["critic"] = time.time() - t0
 
         # ALGO LOGIC: lines 3-8 with Q in place of resets: points, G scored actions each, advantages, buffer
         t0 = time.time()
-        model.eval()
-        points = choose_points(model, replay, args.n_traj_sample, args.n_score_points, rng, args.point_sampling,
-                               device)  # fmt: skip
-        groups = q_scored_groups(model, critic, point_windows(points, replay, device), args.group_size, args.q_score)
+        groups = scored_groups(model, nets.critic, replay, args, rng, device)
         sub_buffer, sub_stats = push_groups(sub_buffer, groups, args.delta_r, args.sub_buffer_size, device)
         stats.update(sub_stats)
         times["scoring"] = time.time() - t0
 
         # ALGO LOGIC: line 10, GRPO updates (Eq. grpo_advantage; one step, so sequence ratio = token ratio)
         t0 = time.time()
-        upd, n_policy_updates = policy_updates(model, ref_model, optimizer, kappa_optimizer, sub_buffer, args.n_updates,
-                                               args.n_batch, args.clip_eps, args.kl_beta, target_entropy,
-                                               args.grad_clip, args.ref_update_every, rng, device,
-                                               f"iteration {iteration}", n_policy_updates)  # fmt: skip
+        upd, n_policy_updates = policy_updates(nets, sub_buffer, args, target_entropy, rng, device, iteration,
+                                               n_policy_updates)  # fmt: skip
         stats.update(upd)
         times["updates"] = time.time() - t0
-        check_finite(f"iteration {iteration}", policy=model, critic=critic)
+        check_finite(f"iteration {iteration}", policy=model, critic=nets.critic)
         check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # finite garbage
 
         # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
         t0 = time.time()
-        returns = native_evaluation(iteration)
+        evaluation = evaluate_policy(model, args, spec, state_mean, state_std, device, f"iteration {iteration}")
         times["eval"] = time.time() - t0
-        study = protocol(iteration)  # after the native evaluation: it logs the same values with the flags as without
-        score = spec.normalized_score(returns)
+        # after the native evaluation: it logs the same values with the flags as without
+        study = protocol_metrics(model, args, spec, state_mean, state_std, device, iteration)
 
         # TRY NOT TO MODIFY: logging and checkpoints
-        row = {"iteration": iteration, "env_steps": env_steps, "eval/normalized_score": float(score.mean()),
-               "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+        row = {"iteration": iteration, "env_steps": env_steps, **evaluation,
                "rollout/full_return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
                "rollout/env_steps": int(steps), **stats, **{f"time/{k}": v for k, v in times.items()},
                **study}  # fmt: skip
         run.log(row)
         print(
-            f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
-            f"env_steps {env_steps}  q_loss {stats.get('critic/q1_loss', float('nan')):.3f}  "
+            f"iter {iteration}/{args.iterations}  score {evaluation['eval/normalized_score']:6.2f}  "
+            f"return {evaluation['eval/return']:8.1f}  env_steps {env_steps}  "
+            f"q_loss {stats.get('critic/q1_loss', float('nan')):.3f}  "
             f"Q {stats['sub/q_mean']:.2f}  kept {stats['sub/kept_fraction']:.2f}  "
             f"ratio {stats.get('train/ratio_mean', float('nan')):.3f}  clip {stats.get('train/clip_frac', 0):.2f}  "
             f"kl {stats.get('train/kl', 0):.4f}  H {stats.get('train/entropy', float('nan')):.2f}  "
@@ -970,14 +987,10 @@ if __name__ == "__main__":
                 iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
                 eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
                 dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, env_steps=env_steps,
-                n_policy_updates=n_policy_updates, n_critic_updates=n_critic_updates,
-                **{key: obj.state_dict() for key, obj in resumed.items()}, replay=replay, sub_buffer=sub_buffer,
-                critic_replay=critic_replay,
+                n_policy_updates=n_policy_updates, n_critic_updates=n_critic_updates, **nets_state(nets),
+                replay=replay, sub_buffer=sub_buffer, critic_replay=critic_replay,
             )  # fmt: skip
     print(f"checkpoint: {run.checkpoint}")
-    if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
-        video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.g_online,
-                               args.c_online, state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
-                               device)  # fmt: skip
-        print(f"video: {video['path']} (return {video['return']:.1f}, {video['length']} steps)")
+    if args.capture_video:
+        capture_video(model, args, state_mean, state_std, device)
     run.finish()

@@ -1,6 +1,7 @@
 """Q-guided GRPO-DT's pieces (q_grpo_dt.py) with values that can fail, and a resumable end-to-end run."""
 
 import copy
+import dataclasses
 import math
 import os
 
@@ -82,6 +83,8 @@ def test_critic_gamma_and_lr_per_domain():
     assert (h.critic_pretrain_steps, h.critic_replay_size) == (10_000, 1000)
     assert (a.critic_pretrain_steps, a.critic_replay_size) == (200_000, 2000)
     assert (d.critic_pretrain_steps, d.critic_replay_size) == (40_000, 5000)
+    w = q_grpo_dt.resolve(q_grpo_dt.Args(env_id="walker2d-medium-v2"))  # ODT+TD3's 10000 x 2 on walker2d
+    assert (w.critic_pretrain_steps, w.critic_replay_size, w.critic_lr, w.critic_gamma) == (20_000, 1000, 1e-3, 0.99)
 
 
 # ---- Polyak update and the critic's LayerNorm switch ---------------------------------------------------
@@ -232,12 +235,21 @@ def test_pretrain_critic_learns_the_offline_returns_with_the_dt_as_target_policy
     s = torch.linspace(-1, 1, 21)[:, None]
     err_before = (critic(s, torch.zeros(21, 1))[0] - 2 * s[:, 0]).abs().mean().item()
     opt = torch.optim.AdamW(critic.parameters(), lr=1e-2)
-    out = q_grpo_dt.pretrain_critic(critic, critic_target, opt, model, flat, 400, 64, 1, 0.99, 0.2, 0.5, 0.005,
-                                    np.random.default_rng(1), "cpu")  # fmt: skip
+    policy_target = copy.deepcopy(model).requires_grad_(False)
+    with torch.no_grad():
+        policy_target.action_head.bias.add_(1.0)
+    frozen = copy.deepcopy(policy_target.state_dict())
+    nets = nets_of(model=model, critic=critic, critic_target=critic_target, policy_target=policy_target,
+                   critic_optimizer=opt)  # fmt: skip
+    args = q_grpo_dt.Args(critic_pretrain_steps=400, critic_batch=64, c_online=1, critic_gamma=0.99, tau=0.005)
+    out = q_grpo_dt.pretrain_critic(nets, flat, args, np.random.default_rng(1), "cpu")
     err_after = (critic(s, torch.zeros(21, 1))[0] - 2 * s[:, 0]).abs().mean().item()
     assert err_after < 0.1 < err_before
     assert out["critic_pretrain/q1_loss"] < 0.02
     assert not any(torch.equal(a, b) for a, b in zip(critic_target.parameters(), critic.parameters()))  # Polyak
+    # the DT is the target policy here and does not change: the policy target's Polyak copy does not move
+    same_values(policy_target.state_dict(), frozen)
+    assert q_grpo_dt.pretrain_critic(nets, flat, q_grpo_dt.Args(critic_pretrain_steps=0), None, "cpu") == {}
 
 
 def test_offline_dataset_path_follows_the_checkpoint_source(tmp_path):
@@ -278,6 +290,11 @@ def make_policy(kappa=0.05, lr=0.05):
     opt = torch.optim.SGD([p for g in model.optim_groups(0.0) for p in g["params"]], lr=lr)
     kopt = torch.optim.SGD([model.log_temperature], lr=0.1)
     return model, ref, opt, kopt
+
+
+def nets_of(**parts) -> "q_grpo_dt.Nets":
+    """A Nets with the given parts and None for the others (the function under test does not touch them)."""
+    return q_grpo_dt.Nets(**{**{f.name: None for f in dataclasses.fields(q_grpo_dt.Nets)}, **parts})
 
 
 def test_grpo_policy_step_loss_is_minus_surrogate_plus_beta_kl_minus_kappa_h():
@@ -374,19 +391,19 @@ def test_push_groups_advantages_filter_and_fifo_by_hand():
 def test_policy_updates_count_the_run_and_refresh_pi_ref_on_its_schedule():
     """pi_ref <- pi after every ref_update_every-th update of the run, counted across iterations."""
     model, ref, opt, kopt = make_policy(lr=0.05)
+    nets = nets_of(model=model, ref_model=ref, optimizer=opt, kappa_optimizer=kopt)
     buf = policy_batch(model)
-    stats, done = q_grpo_dt.policy_updates(model, ref, opt, kopt, buf, 2, 4, 0.2, 1e-3, -2.0, 0.5, 3,
-                                           np.random.default_rng(0), "cpu", "iteration 1", 0)  # fmt: skip
+    args = q_grpo_dt.Args(n_updates=2, n_batch=4, clip_eps=0.2, kl_beta=1e-3, grad_clip=0.5, ref_update_every=3)
+    stats, done = q_grpo_dt.policy_updates(nets, buf, args, -2.0, np.random.default_rng(0), "cpu", 1, 0)
     assert done == 2 and set(stats) >= {"train/ratio_mean", "train/kl", "train/kappa"}
     assert not torch.equal(ref.action_head.bias, model.action_head.bias)  # 2 updates: no refresh yet
-    _, done = q_grpo_dt.policy_updates(model, ref, opt, kopt, buf, 1, 4, 0.2, 1e-3, -2.0, 0.5, 3,
-                                       np.random.default_rng(1), "cpu", "iteration 2", done)  # fmt: skip
+    args.n_updates = 1
+    _, done = q_grpo_dt.policy_updates(nets, buf, args, -2.0, np.random.default_rng(1), "cpu", 2, done)
     assert done == 3
     for p, r in zip(model.parameters(), ref.parameters()):  # the 3rd update of the run refreshed pi_ref
         assert torch.equal(p, r)
-    assert q_grpo_dt.policy_updates(
-        model, ref, opt, kopt, None, 8, 4, 0.2, 1e-3, -2.0, 0.5, 3, np.random.default_rng(2), "cpu", "iteration 3", 3
-    ) == ({}, 3)  # empty buffer
+    args.n_updates = 8
+    assert q_grpo_dt.policy_updates(nets, None, args, -2.0, np.random.default_rng(2), "cpu", 3, 3) == ({}, 3)  # empty
 
 
 def test_critic_updates_move_both_targets_and_name_the_step_of_a_nan():
@@ -402,17 +419,60 @@ def test_critic_updates_move_both_targets_and_name_the_step_of_a_nan():
     critic = q_grpo_dt.TwinCritic(3, 2, 16, layer_norm=False)
     critic_target = copy.deepcopy(critic).requires_grad_(False)
     opt = torch.optim.AdamW(critic.parameters(), lr=1e-2)
-    stats = q_grpo_dt.critic_updates(critic, critic_target, opt, policy_target, model, replay, 3, 5, 2, 0.99, 0.2,
-                                     0.5, 1.0, rng, "cpu", "iteration 1", 0)  # fmt: skip
+    nets = nets_of(model=model, critic=critic, critic_target=critic_target, policy_target=policy_target,
+                   critic_optimizer=opt)  # fmt: skip
+    args = q_grpo_dt.Args(critic_steps=3, critic_batch=5, c_online=2, critic_gamma=0.99, tau=1.0)
+    stats = q_grpo_dt.critic_updates(nets, replay, args, rng, "cpu", 1, 0)
     assert stats["critic/replay_transitions"] == 12 and np.isfinite(stats["critic/q1_loss"])
     for a, b in [*zip(critic_target.parameters(), critic.parameters()), *zip(policy_target.parameters(),
                                                                               model.parameters())]:  # fmt: skip
         assert torch.equal(a, b)
     for record in replay:  # every batch holds a NaN reward: the first step stops, and says which it was
         record["rewards"][:] = np.nan
+    args.critic_steps, args.critic_batch, args.tau = 2, 64, 0.005
     with pytest.raises(NonFiniteError, match="iteration 2, critic step 4"):
-        q_grpo_dt.critic_updates(critic, critic_target, opt, policy_target, model, replay, 2, 64, 2, 0.99, 0.2, 0.5,
-                                 0.005, rng, "cpu", "iteration 2", 3)  # fmt: skip
+        q_grpo_dt.critic_updates(nets, replay, args, rng, "cpu", 2, 3)
+
+
+def test_nets_start_from_the_pretrained_dt_and_come_back_from_the_checkpoint_at_this_runs_rates():
+    """build_nets: dropout off, kappa = kappa_init, pi_ref and the policy target copies of the DT; nets_state and
+    load_nets restore every part exactly (optimiser moments included), with the resumed run's learning rates."""
+    args = q_grpo_dt.resolve(q_grpo_dt.Args(env_id="hopper-random-v2", critic_hidden=16))
+
+    def pretrained(seed):
+        torch.manual_seed(seed)
+        return DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.1, max_length=2))
+
+    saved = q_grpo_dt.build_nets(pretrained(0), args, "cpu")
+    assert all(m.p == 0.0 for m in saved.model.modules() if isinstance(m, nn.Dropout))
+    assert saved.model.temperature.item() == pytest.approx(args.kappa_init)
+    same_values(saved.ref_model.state_dict(), saved.model.state_dict())
+    same_values(saved.policy_target.state_dict(), saved.model.state_dict())
+    for opt in (saved.optimizer, saved.kappa_optimizer, saved.critic_optimizer):  # one step each: moments to restore
+        for group in opt.param_groups:
+            for p in group["params"]:
+                p.grad = torch.ones_like(p)
+        opt.step()
+    with torch.no_grad():
+        for net in (saved.ref_model, saved.policy_target, saved.critic_target):
+            for p in net.parameters():
+                p.add_(1.0)
+    ck = {"model_state": saved.model.state_dict(), **q_grpo_dt.nets_state(saved)}
+    assert set(ck) == {"model_state", *q_grpo_dt.CHECKPOINT_PARTS}
+    resumed_args = q_grpo_dt.resolve(q_grpo_dt.Args(env_id="hopper-random-v2", critic_hidden=16, learning_rate=3e-5,
+                                                    kappa_lr=2e-4, critic_lr=5e-4))  # fmt: skip
+    restored = q_grpo_dt.build_nets(pretrained(1), resumed_args, "cpu")
+    q_grpo_dt.load_nets(restored, ck, resumed_args)
+    same_values(restored.model.state_dict(), saved.model.state_dict())
+    for key, field in q_grpo_dt.CHECKPOINT_PARTS.items():
+        restored_state = getattr(restored, field).state_dict()
+        if "optimizer" in key:  # the saved moments, this run's rates
+            assert [g["lr"] for g in restored_state["param_groups"]] == [
+                {"optimizer": 3e-5, "kappa_optimizer": 2e-4, "critic_optimizer": 5e-4}[key]
+            ] * len(restored_state["param_groups"])
+            same_values(restored_state["state"], ck[key]["state"], key)
+        else:
+            same_values(restored_state, ck[key], key)
 
 
 def test_probe_groups_scores_offline_points_with_the_critic():
@@ -426,11 +486,13 @@ def test_probe_groups_scores_offline_points_with_the_critic():
     flat = q_grpo_dt.flatten_records(q_grpo_dt.offline_records(trajs, np.zeros(3, np.float32),
                                                                np.ones(3, np.float32), 1e-3, "hopper"))  # fmt: skip
     model, _, _, _ = make_policy()
+    args = q_grpo_dt.Args(n_traj_sample=3, n_score_points=2, c_online=2, group_size=4, q_score="min", delta_r=0.0)
     torch.manual_seed(0)
-    wide = q_grpo_dt.probe_groups(model, FakeCritic(), flat, 6, 2, 4, "min", 0.0, np.random.default_rng(0), "cpu")
+    wide = q_grpo_dt.probe_groups(model, FakeCritic(), flat, args, np.random.default_rng(0), "cpu")
     assert wide["sub/kept_fraction"] == 1.0 and wide["sub/q_group_std"] > 0  # sampled actions differ
     torch.manual_seed(0)
-    none = q_grpo_dt.probe_groups(model, FakeCritic(), flat, 6, 2, 4, "min", 1e9, np.random.default_rng(0), "cpu")
+    args.delta_r = 1e9
+    none = q_grpo_dt.probe_groups(model, FakeCritic(), flat, args, np.random.default_rng(0), "cpu")
     assert none["sub/kept_fraction"] == 0.0 and none["sub/q_mean"] == wide["sub/q_mean"]
 
 
@@ -536,7 +598,9 @@ def test_protocol_evaluations_at_the_native_context_and_target_give_the_native_s
     torch.manual_seed(0)
     model = DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=3))
     mean, std, spec = np.zeros(11, np.float32), np.ones(11, np.float32), get_spec("hopper-random-v2")
-    returns, lengths = q_grpo_dt.evaluate(model, spec.name, 3, 3600.0, 2, mean, std, 1e-3, 10_000, "cpu")
+    episodes, _ = q_grpo_dt.run_episodes(model, spec.name, 3, 10_000, 3600.0, 2, mean, std, 1e-3, "cpu",
+                                         deterministic=True)  # the native evaluation's episodes  # fmt: skip
+    returns, lengths = np.array([e["return"] for e in episodes]), np.array([e["length"] for e in episodes])
     model.train()
     rng = np.random.default_rng(5)
     before = (torch.get_rng_state(), np.random.get_state()[1].copy(), random.getstate(), rng.bit_generator.state)
