@@ -32,6 +32,7 @@ Implementation details, with where each comes from: docs/iql.md.
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import math
 import os
@@ -50,9 +51,17 @@ from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, returns_to_go, sample_segments
 from common.envs import DatasetError, get_spec, transform_reward
 from common.evaluation import check_protocol, evaluate, protocol_evaluations
-from common.model import ContextWindow, build_optimizer, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
+from common.model import build_optimizer, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
 from common.presets import IQL
 from common.pretrain_cache import pretrained_checkpoint
+from common.replay import (
+    collect_iteration,
+    flatten_replay,
+    hindsight_relabel,
+    push_fifo,
+    seed_replay,
+    with_next_observations,
+)
 from common.runs import (
     Run,
     UserError,
@@ -62,14 +71,12 @@ from common.runs import (
     prepare_run_dir,
     write_config,
 )
-from common.state import BatchEnv
 from common.td3 import polyak_update
 from common.video import record_episode
 
 PRESETS = IQL  # per-dataset values from Yan et al.'s code and IQL's own (common/presets.py, docs/iql.md)
 EXP_ADV_MAX = 100.0  # Yan et al. (and Kostrikov et al.): exp(beta * advantage) is clamped at 100
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
-ROLLOUT_SEED_STRIDE = 1_000_003
 # Divergence guard (docs/iql.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
 # Measured, iteration means of tiny hopper runs: entropy >= 0.2 nats, |Q1|, |V| <= 0.23 (bound 2.6e3); at learning
 # rate 1e3: entropy -4.7e7 to -1.5e8 from the 1st iteration on; at critic learning rate 1e3: Q1 1.1e17, V 1e17
@@ -302,117 +309,22 @@ class IQLCritic(nn.Module):
         return self.v(self._inputs([states], timesteps)).squeeze(-1)
 
 
-def with_next_observations(trajectory: dict) -> dict:
-    """Give a trajectory ``next_observations`` if its file has none: obs[t+1], and obs[T-1] for the last step."""
-    if "next_observations" not in trajectory:
-        obs = trajectory["observations"]
-        trajectory["next_observations"] = np.concatenate([obs[1:], obs[-1:]])
-    return trajectory
+# ALGO LOGIC: online rollouts and the replay: ODT's trajectory replay (common/replay.py), as Yan et al.'s code keeps it
 
 
-# ALGO LOGIC: online rollouts
+def online_rollouts(model, args: Args, state_mean, state_std, device, n_episodes: int) -> tuple[list, int]:
+    """One iteration's exploration: rounds at online_rtg until ``min_env_steps`` new steps (``collect_iteration``),
+    sampled from the stochastic DT, on raw rewards (the RTG tokens drop by them), with the true terminals (a time-out
+    bootstraps). Returns (the trajectories, their steps)."""
+    return collect_iteration(model, args.env_id, args.rollout_envs, args.min_env_steps, args.seed, n_episodes,
+                             args.online_rtg, args.eval_context, state_mean, state_std, args.rtg_scale,
+                             device)  # fmt: skip
 
 
-@torch.no_grad()
-def collect_trajectories(model, env_id, n, seed, online_rtg, context, state_mean, state_std, rtg_scale,
-                         device) -> tuple[list[dict], int]:  # fmt: skip
-    """n full exploration trajectories in parallel, sampled from the stochastic DT conditioned on online_rtg.
-
-    Each holds observations, actions, rewards, terminals (true terminals only), next_observations and the
-    RTG tokens it was rolled out with (``rollout_rtg``).
-    """
-    model.eval()
-    envs = BatchEnv(env_id, n)
-    obs = envs.reset(seed)
-    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n, float(online_rtg))
-    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
-    keys = ("observations", "actions", "rewards", "terminals", "next_observations", "rollout_rtg")
-    rec = [{k: [] for k in keys} for _ in range(n)]
-    steps = 0
-    while envs.alive.any():
-        alive = np.flatnonzero(envs.alive)
-        action = window.act(model, deterministic=False)[0].cpu().numpy()
-        window.push_action(alive, action[alive])
-        next_obs, reward, terminated, _ = envs.step(action)
-        for i in alive:
-            for key, value in zip(keys, (obs[i], action[i], reward[i], terminated[i], next_obs[i],
-                                         rtg[i] * rtg_scale)):  # fmt: skip
-                rec[i][key].append(value)
-        steps += len(alive)
-        rtg[alive] -= reward[alive]
-        cont = alive[envs.alive[alive]]
-        if len(cont):
-            window.push_step(cont, (next_obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
-        obs = next_obs
-    envs.close()
-    trajectories = []
-    for r in rec:
-        t = {k: np.asarray(v, np.float32) for k, v in r.items()}
-        t["terminals"] = t["terminals"].astype(bool)
-        trajectories.append(t)
-    return trajectories, steps
-
-
-def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
-    """ODT's hindsight return relabeling, which Yan et al.'s replay keeps: RTG tokens = achieved return-to-go.
-
-    A rollout conditions on online_rtg minus the rewards so far (kept as ``rollout_rtg``); for training every
-    step's RTG token becomes rtg_scale * sum of the rewards that followed it. The critic ignores RTG tokens.
-    """
-    trajectory["rtg"] = returns_to_go(trajectory["rewards"], rtg_scale)
-    return trajectory
-
-
-def collect_iteration(model, args: Args, state_mean, state_std, device, n_episodes: int) -> tuple[list, int]:
-    """One iteration's exploration: rounds of ``rollout_envs`` trajectories at online_rtg until at least
-    ``min_env_steps`` new steps, at least one round (Yan et al.'s main.py online_tuning: ``while True``, rollouts,
-    ``if tot_len >= minimum_sapairs_per_iter: break``). A round's reset seeds continue from the episodes so far.
-    Returns (the trajectories, their steps)."""
-    new_trajs, steps = [], 0
-    while steps == 0 or steps < args.min_env_steps:
-        seed = args.seed * ROLLOUT_SEED_STRIDE + n_episodes + len(new_trajs)
-        trajs, s = collect_trajectories(model, args.env_id, args.rollout_envs, seed, args.online_rtg, args.eval_context,
-                                        state_mean, state_std, args.rtg_scale, device)  # fmt: skip
-        new_trajs += trajs
-        steps += s
-    return new_trajs, steps
-
-
-# ALGO LOGIC: the replay (ODT's ReplayBuffer: trajectories, FIFO)
-
-
-def seed_replay(trajectories: list[dict], replay_size: int) -> list[dict]:
-    """ODT: the replay starts with the ``replay_size`` highest-return offline trajectories, ascending by return."""
-    returns = np.array([float(np.sum(t["rewards"])) for t in trajectories])
-    order = np.argsort(returns, kind="stable")[-replay_size:]
-    return [trajectories[i] for i in order]
-
-
-def push_fifo(replay: list[dict], new: list[dict], replay_size: int) -> list[dict]:
-    """Append new trajectories and keep the newest ``replay_size``."""
-    return (replay + new)[-replay_size:]
-
-
-def flatten_replay(trajectories: list[dict], state_mean, state_std, env_id: str) -> dict:
-    """Concatenate trajectories once per iteration into flat arrays, with next states and the critic's rewards."""
-    cat, family = np.concatenate, get_spec(env_id).family
-    lengths = np.array([len(t["rewards"]) for t in trajectories])
-
-    def norm(key):
-        return ((cat([t[key] for t in trajectories]) - state_mean) / state_std).astype(np.float32)
-
-    return {
-        "lengths": lengths,
-        "offsets": cat([[0], np.cumsum(lengths)[:-1]]),
-        "states": norm("observations"),
-        "next_states": norm("next_observations"),
-        "actions": cat([t["actions"] for t in trajectories]).astype(np.float32),
-        "rtg": cat([t["rtg"] for t in trajectories]).astype(np.float32),
-        "critic_rewards": transform_reward(family, cat([t["rewards"] for t in trajectories]).astype(np.float32)),
-        "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
-        "timesteps": cat([np.arange(n) for n in lengths]),
-    }
+def critic_rewards(rewards: np.ndarray, env_id: str) -> np.ndarray:
+    """What IQL's critic learns from: the family's transformed rewards (``common.envs.transform_reward``), as Yan et
+    al. wrap every environment in TransformReward; the RTG tokens stay raw, as the DT was pretrained on them."""
+    return transform_reward(get_spec(env_id).family, rewards)
 
 
 # ALGO LOGIC: the updates (Yan et al.'s trainer.py, IQL)
@@ -444,7 +356,7 @@ def iql_critic_loss(critic, critic_target, batch: dict, expectile: float, gamma:
         target_q = torch.minimum(tq1, tq2)  # [B, K]
         # decision: the next state's timestep is t + 1 (Yan et al. pass t, the same step's)
         next_v = critic_target.value(batch["next_states"], t + 1)
-        y = q_target(batch["critic_rewards"], batch["terminals"], next_v, gamma)
+        y = q_target(batch["rewards"], batch["terminals"], next_v, gamma)
     v = critic.value(batch["states"], t)
     advantage = target_q - v
     v_loss = expectile_loss(advantage, expectile, mask)
@@ -612,6 +524,7 @@ if __name__ == "__main__":
                        args.time_bits if args.time_aware else 0).to(device)  # fmt: skip
     critic_target = copy.deepcopy(critic).requires_grad_(False)
     critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=args.critic_weight_decay)
+    critic_reward = functools.partial(critic_rewards, env_id=args.env_id)  # the flat replay's rewards
     for t in offline:  # offline RTG tokens come from the data's own rewards
         with_next_observations(t)
         t["rtg"] = returns_to_go(t["rewards"], args.rtg_scale)
@@ -667,7 +580,7 @@ if __name__ == "__main__":
         score = spec.normalized_score(returns)
         print(f"pretrained policy: normalized score {score.mean():.2f}, return {returns.mean():.1f}")
         t0 = time.time()
-        flat = flatten_replay(offline, state_mean, state_std, args.env_id)
+        flat = flatten_replay(offline, state_mean, state_std, critic_reward)
         done, pstats = 0, {}
         while done < args.critic_pretrain_steps:
             chunk = min(args.log_every, args.critic_pretrain_steps - done)
@@ -675,7 +588,7 @@ if __name__ == "__main__":
             done += chunk
             print(f"critic pretrain {done}/{args.critic_pretrain_steps}  " + "  ".join(
                 f"{k[6:]} {v:.4f}" for k, v in pstats.items()) + f"  ({time.time() - t0:.0f}s)")  # fmt: skip
-        check_diverged("critic pretraining", **divergence_bounds(pstats, target_entropy, flat["critic_rewards"],
+        check_diverged("critic pretraining", **divergence_bounds(pstats, target_entropy, flat["rewards"],
                                                                  args.gamma))  # before row 0 and save(0)  # fmt: skip
         del flat
         run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
@@ -689,7 +602,7 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: exploration rollouts at online_rtg, rounds until at least min_env_steps new steps
         t0 = time.time()
-        new_trajs, steps = collect_iteration(model, args, state_mean, state_std, device, n_episodes)
+        new_trajs, steps = online_rollouts(model, args, state_mean, state_std, device, n_episodes)
         n_episodes += len(new_trajs)
         new_trajs = [hindsight_relabel(t, args.rtg_scale) for t in new_trajs]  # Yan et al.'s replay relabels (ODT)
         replay = push_fifo(replay, new_trajs, args.replay_size)
@@ -698,10 +611,10 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: critic and actor steps on length-proportional samples of the replay
         t0 = time.time()
-        flat = flatten_replay(replay, state_mean, state_std, args.env_id)
+        flat = flatten_replay(replay, state_mean, state_std, critic_reward)
         stats, n_updates = update_block(nets, flat, args.updates_per_iter, True, args, rng, device, n_updates,
                                         target_entropy)  # fmt: skip
-        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy, flat["critic_rewards"],
+        check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy, flat["rewards"],
                                                                       args.gamma))  # before any save  # fmt: skip
         times["updates"] = time.time() - t0
 

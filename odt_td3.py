@@ -53,7 +53,6 @@ from common.datasets import load_trajectories, returns_to_go, sample_segments, s
 from common.envs import DatasetError, get_spec, transform_reward
 from common.evaluation import check_protocol, protocol_evaluations
 from common.model import (
-    ContextWindow,
     DecisionTransformer,
     DTConfig,
     build_optimizer,
@@ -62,6 +61,15 @@ from common.model import (
     tanh_gaussian_log_prob,
 )
 from common.presets import ODT_TD3
+from common.replay import (
+    collect_iteration,
+    collect_trajectories,
+    flatten_replay,
+    hindsight_relabel,
+    push_fifo,
+    seed_replay,
+    with_next_observations,
+)
 from common.runs import (
     Run,
     UserError,
@@ -71,7 +79,6 @@ from common.runs import (
     prepare_run_dir,
     write_config,
 )
-from common.state import BatchEnv
 from common.td3 import TwinCritic, polyak_update, td3_target
 from common.video import record_episode
 
@@ -81,7 +88,6 @@ PRESETS = ODT_TD3  # Yan et al.'s published per-dataset commands, one row per da
 RTG_SCALE_BY_FAMILY = {"pen": 1.0, "hammer": 1.0}
 DEFAULT_RTG_SCALE = 1e-3
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
-ROLLOUT_SEED_STRIDE = 1_000_003
 # Divergence guard (docs/odt_td3.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
 # Measured, iteration means of tiny ODT runs: entropy >= -0.4 nats; at learning rate 1e3: entropy -1.1e7 to
 # -1.1e8 from the 1st iteration on. ODT+TD3's actor is deterministic (tanh-bounded actions, no entropy logged)
@@ -305,18 +311,6 @@ def reward_transform(rewards: np.ndarray, env_id: str) -> np.ndarray:
     return transform_reward(get_spec(env_id).family, np.asarray(rewards, np.float32))  # float32, as their data
 
 
-def with_next_observations(trajectory: dict) -> dict:
-    """Give a trajectory ``next_observations`` if its file has none: obs[t+1], and obs[T-1] for the last step.
-
-    The last step's stand-in only matters for a time-out (a terminal is masked); D4RL MuJoCo files,
-    Minari data, generated stand-ins and online rollouts all carry the real next observations.
-    """
-    if "next_observations" not in trajectory:
-        obs = trajectory["observations"]
-        trajectory["next_observations"] = np.concatenate([obs[1:], obs[-1:]])
-    return trajectory
-
-
 @dataclass
 class Nets:
     """What trains, with its optimisers: the DT (both modes) and ODT+TD3's critic side (None in ODT mode)."""
@@ -373,133 +367,18 @@ def load_nets(nets: Nets, ck: dict, args: Args) -> None:
     apply_learning_rate(nets.temperature_optimizer, args.temperature_lr)
 
 
-# ALGO LOGIC: online rollouts (their main.py online_tuning, evaluation.py vec_evaluate_episode_rtg)
+# ALGO LOGIC: online rollouts and the replay: ODT's trajectory replay (common/replay.py, their main.py online_tuning)
 
 
-@torch.no_grad()
-def collect_trajectories(model, env_id, n, seed, target_rtg, context, state_mean, state_std, rtg_scale, device,
-                         exploration_noise, rng, explore: bool = True) -> tuple[list[dict], int]:  # fmt: skip
-    """n full trajectories in parallel, conditioned on target_rtg (their evaluation.py ``vec_evaluate_episode_rtg``).
-
-    explore=True (online rollouts): the stochastic DT (ODT) samples; the deterministic DT (ODT+TD3) adds
-    N(0, noise^2) to its action, clipped to [-1, 1]. explore=False (evaluation): the mean or plain
-    action. The environment's rewards are transformed (``reward_transform``, as their ``TransformReward``
-    wrapper) and the RTG token is rtg_scale * (target_rtg - the transformed rewards so far). Each
-    trajectory holds observations, actions, rewards (transformed), raw_rewards, terminals,
-    next_observations and the RTG tokens it was rolled out with (``rollout_rtg``). Its last step is
-    marked terminal whether the episode terminated or timed out, as their evaluation.py does
-    (``terminals[-1] = 1``), so the critic never bootstraps past the end of an online trajectory.
-    """
-    model.eval()
-    envs = BatchEnv(env_id, n)
-    obs = envs.reset(seed)
-    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n, float(target_rtg))
-    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
-    keys = ("observations", "actions", "rewards", "raw_rewards", "next_observations", "rollout_rtg")
-    rec = [{k: [] for k in keys} for _ in range(n)]
-    steps = 0
-    while envs.alive.any():
-        alive = np.flatnonzero(envs.alive)
-        if model.cfg.stochastic:
-            action = window.act(model, deterministic=not explore)[0].cpu().numpy()
-        else:
-            action = window.act(model, deterministic=True)[0].cpu().numpy()
-            if explore:
-                action = np.clip(action + exploration_noise * rng.standard_normal(action.shape), -1.0, 1.0)
-        window.push_action(alive, action[alive])
-        next_obs, raw_reward, _, _ = envs.step(action)
-        reward = reward_transform(raw_reward, env_id)
-        for i in alive:
-            for key, value in (("observations", obs[i]), ("actions", action[i]), ("rewards", reward[i]),
-                               ("raw_rewards", raw_reward[i]), ("next_observations", next_obs[i]),
-                               ("rollout_rtg", rtg[i] * rtg_scale)):  # fmt: skip
-                rec[i][key].append(value)
-        steps += len(alive)
-        rtg[alive] -= reward[alive]
-        cont = alive[envs.alive[alive]]
-        if len(cont):
-            window.push_step(cont, (next_obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
-        obs = next_obs
-    envs.close()
-    trajectories = []
-    for r in rec:
-        t = {k: np.asarray(v, np.float32) for k, v in r.items()}
-        t["terminals"] = np.zeros(len(t["rewards"]), dtype=bool)
-        t["terminals"][-1] = True  # their evaluation.py: every online trajectory ends with a terminal flag
-        trajectories.append(t)
-    return trajectories, steps
-
-
-def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
-    """Hindsight return relabeling (ODT; kept by ODT+TD3): the RTG tokens become the achieved return-to-go.
-
-    A rollout conditions on g_online minus the rewards received so far (``rollout_rtg``); for
-    training, every step's RTG token is replaced by rtg_scale * sum of the rewards that actually
-    followed it. Paper section 3.1: this breaks the importance ratio pi(a|s,g_actual)/pi_old(a|s,g_online)
-    that GRPO/PPO rely on, which is why GRPO-DT and PPO-DT drop it. ODT and ODT+TD3 have no ratio (a
-    supervised loss, plus a critic that ignores the RTG), so they keep it, as their code does.
-    """
-    trajectory["rtg"] = returns_to_go(trajectory["rewards"], rtg_scale)
-    return trajectory
-
-
-def collect_iteration(model, args: Args, state_mean, state_std, device, rng, n_episodes: int) -> tuple[list, int]:
-    """One iteration's exploration: rounds of ``rollout_envs`` trajectories at online_rtg until at least
-    ``min_env_steps`` new steps, at least one round (their main.py online_tuning: ``while True``, rollouts, ``if
-    tot_len >= minimum_sapairs_per_iter: break``). A round's reset seeds continue from the episodes so far.
-    Returns (the trajectories, their steps)."""
-    new_trajs, steps = [], 0
-    while steps == 0 or steps < args.min_env_steps:
-        seed = args.seed * ROLLOUT_SEED_STRIDE + n_episodes + len(new_trajs)
-        trajs, s = collect_trajectories(model, args.env_id, args.rollout_envs, seed, args.online_rtg, args.eval_context,
-                                        state_mean, state_std, args.rtg_scale, device, args.exploration_noise,
-                                        rng)  # fmt: skip
-        new_trajs += trajs
-        steps += s
-    return new_trajs, steps
-
-
-# ALGO LOGIC: the replay (ODT's ReplayBuffer: trajectories, FIFO)
-
-
-def seed_replay(trajectories: list[dict], replay_size: int) -> list[dict]:
-    """ODT: the replay starts with the ``replay_size`` highest-return offline trajectories, ascending by return.
-
-    The list is a FIFO (``push_fifo``): the oldest, here the worst offline trajectories, leave first.
-    """
-    returns = np.array([float(np.sum(t["rewards"])) for t in trajectories])
-    order = np.argsort(returns, kind="stable")[-replay_size:]
-    return [trajectories[i] for i in order]
-
-
-def push_fifo(replay: list[dict], new: list[dict], replay_size: int) -> list[dict]:
-    """Append new trajectories and keep the newest ``replay_size``."""
-    return (replay + new)[-replay_size:]
-
-
-def flatten_replay(trajectories: list[dict], state_mean, state_std) -> dict:
-    """Concatenate trajectories once per iteration into flat arrays (as SegmentBatcher does), plus what TD3 needs.
-
-    Every trajectory carries transformed ``rewards`` (``reward_transform``) and ``rtg`` built from them
-    (offline: from its rewards; online: hindsight-relabeled).
-    """
-    cat = np.concatenate
-    lengths = np.array([len(t["rewards"]) for t in trajectories])
-    rewards = cat([t["rewards"] for t in trajectories]).astype(np.float32)
-    return {
-        "lengths": lengths,
-        "offsets": cat([[0], np.cumsum(lengths)[:-1]]),
-        "states": ((cat([t["observations"] for t in trajectories]) - state_mean) / state_std).astype(np.float32),
-        "next_states": ((cat([t["next_observations"] for t in trajectories]) - state_mean) / state_std).astype(
-            np.float32
-        ),
-        "actions": cat([t["actions"] for t in trajectories]).astype(np.float32),
-        "rtg": cat([t["rtg"] for t in trajectories]).astype(np.float32),
-        "rewards": rewards,  # transformed: the RTG tokens and the critic's targets are built from these
-        "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
-        "timesteps": cat([np.arange(n) for n in lengths]),
-    }
+def online_rollouts(model, args: Args, state_mean, state_std, device, rng, n_episodes: int) -> tuple[list, int]:
+    """One iteration's exploration: rounds at online_rtg until ``min_env_steps`` new steps (``collect_iteration``),
+    acting as ODT (the stochastic DT samples) or ODT+TD3 (its action + N(0, exploration_noise^2), clipped to [-1, 1])
+    act, on transformed rewards (their TransformReward wrapper), each trajectory's last step terminal whether it
+    terminated or timed out (their evaluation.py: ``terminals[-1] = 1``). Returns (the trajectories, their steps)."""
+    return collect_iteration(model, args.env_id, args.rollout_envs, args.min_env_steps, args.seed, n_episodes,
+                             args.online_rtg, args.eval_context, state_mean, state_std, args.rtg_scale, device,
+                             exploration_noise=args.exploration_noise, rng=rng,
+                             reward_fn=lambda r: reward_transform(r, args.env_id), end_terminal=True)  # fmt: skip
 
 
 # ALGO LOGIC: the updates (their trainer.py)
@@ -703,7 +582,8 @@ def evaluate(model, env_id, n_episodes, target_rtg, context, state_mean, state_s
     The same rollout as the online one (transformed rewards in the RTG tokens), without exploration.
     """
     trajs, _ = collect_trajectories(model, env_id, n_episodes, seed, target_rtg, context, state_mean, state_std,
-                                    rtg_scale, device, 0.0, None, explore=False)  # fmt: skip
+                                    rtg_scale, device, explore=False,
+                                    reward_fn=lambda r: reward_transform(r, env_id))  # fmt: skip
     returns = np.array([float(np.sum(t["raw_rewards"], dtype=np.float64)) for t in trajs])
     return returns, np.array([len(t["rewards"]) for t in trajs])
 
@@ -845,7 +725,7 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: exploration rollouts at online_rtg, rounds until at least min_env_steps new steps
         t0 = time.time()
-        new_trajs, steps = collect_iteration(model, args, state_mean, state_std, device, rng, n_episodes)
+        new_trajs, steps = online_rollouts(model, args, state_mean, state_std, device, rng, n_episodes)
         n_episodes += len(new_trajs)
         # Hindsight return relabeling (ODT; ODT+TD3 keeps it), the step paper section 3.1 removes for GRPO/PPO
         new_trajs = [hindsight_relabel(t, args.rtg_scale) for t in new_trajs]

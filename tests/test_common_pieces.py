@@ -16,6 +16,7 @@ import iql
 import odt_td3
 import ppo_dt
 import q_grpo_dt
+from common import replay
 from common.datasets import SegmentBatcher, sample_segments, sample_trajectory_indices
 from common.envs import DATASETS, make_env, transform_reward
 from common.episodes import Episodes
@@ -357,14 +358,139 @@ def test_q_grpo_dt_keeps_grpo_dts_group_advantage_active_sampling_and_fifo():
     assert (s.item(), f.item()) == (gs.item(), gf.item())
 
 
-def test_iql_keeps_odt_td3s_replay_helpers():
-    """IQL and ODT+TD3 each keep ODT's replay (hindsight relabel, seeding by return, FIFO, next observations)."""
-    rng = np.random.default_rng(1)
-    trajs = [{"observations": rng.normal(size=(t, 2)), "rewards": rng.normal(size=t)} for t in (3, 5, 4, 6)]
+# ---- ODT's trajectory replay, as both baselines use it (common/replay.py) ----------------------------------------
+
+
+def test_the_baselines_use_the_one_replay():
+    """ODT+TD3 and IQL call common/replay.py's pieces themselves (no copy left to drift)."""
+    for name in ("collect_iteration", "flatten_replay", "hindsight_relabel", "push_fifo", "seed_replay",
+                 "with_next_observations"):  # fmt: skip
+        assert getattr(odt_td3, name) is getattr(iql, name) is getattr(replay, name), name
+
+
+def test_hindsight_relabel_and_next_observations_by_hand():
+    traj = {"observations": np.array([[0.0], [1.0], [2.0]], np.float32), "rewards": np.array([1.0, 2.0, 3.0]),
+            "rollout_rtg": np.array([3.6, 3.599, 3.597], np.float32)}  # fmt: skip
+    replay.hindsight_relabel(traj, 0.5)
+    assert traj["rtg"].dtype == np.float32 and traj["rtg"].tolist() == [3.0, 2.5, 1.5]  # 0.5 * (6, 5, 3)
+    assert traj["rollout_rtg"].tolist() == np.array([3.6, 3.599, 3.597], np.float32).tolist()  # kept apart
+    replay.with_next_observations(traj)
+    assert traj["next_observations"].ravel().tolist() == [1.0, 2.0, 2.0]  # obs[t+1], the last step's own at the end
+    given = {"observations": traj["observations"], "next_observations": np.full((3, 1), 7.0)}
+    assert replay.with_next_observations(given)["next_observations"].ravel().tolist() == [7.0] * 3  # kept
+
+
+def test_seed_replay_keeps_the_best_ascending_by_return_and_the_fifo_drops_the_oldest():
+    def traj(ret, name):
+        return {"rewards": np.full(2, ret / 2, np.float32), "name": name}
+
+    offline = [traj(5.0, "a"), traj(1.0, "b"), traj(9.0, "c"), traj(5.0, "d"), traj(7.0, "e")]
+    replay_list = replay.seed_replay(offline, 3)
+    assert [t["name"] for t in replay_list] == ["d", "e", "c"]  # the top 3, ascending: the worst leaves first
+    assert [t["name"] for t in replay.seed_replay(offline, 10)] == ["b", "a", "d", "e", "c"]  # ties keep their order
+    pushed = replay.push_fifo(replay_list, [traj(-1.0, "f"), traj(-2.0, "g")], 3)
+    assert [t["name"] for t in pushed] == ["c", "f", "g"] and len(replay_list) == 3  # the input list is unchanged
+    assert [t["name"] for t in replay.push_fifo(replay_list, [traj(0.0, "h")], 5)] == ["d", "e", "c", "h"]
+
+
+def test_flatten_replay_equals_a_per_trajectory_loop():
+    rng = np.random.default_rng(0)
+    mean, std = np.array([0.5, -1.0], np.float32), np.array([2.0, 0.25], np.float32)
+    trajs = []
+    for n in (3, 1, 5):
+        t = {"observations": rng.normal(size=(n, 2)), "next_observations": rng.normal(size=(n, 2)),
+             "actions": rng.normal(size=(n, 1)), "rewards": rng.normal(size=n), "rtg": rng.normal(size=n),
+             "terminals": rng.random(n) < 0.5}  # fmt: skip
+        trajs.append(t)
+
+    def reward_fn(r):
+        return 2 * r - 1
+
+    flat = replay.flatten_replay(trajs, mean, std, reward_fn)
+    assert flat["lengths"].tolist() == [3, 1, 5] and flat["offsets"].tolist() == [0, 3, 4]
+    for i, t in enumerate(trajs):
+        for j in range(len(t["rewards"])):
+            row = flat["offsets"][i] + j
+            assert flat["timesteps"][row] == j
+            np.testing.assert_array_equal(flat["states"][row], ((t["observations"][j] - mean) / std).astype(np.float32))
+            np.testing.assert_array_equal(flat["next_states"][row],
+                                          ((t["next_observations"][j] - mean) / std).astype(np.float32))  # fmt: skip
+            assert flat["actions"][row] == np.float32(t["actions"][j, 0])
+            assert flat["rtg"][row] == np.float32(t["rtg"][j])
+            assert flat["rewards"][row] == reward_fn(np.float32(t["rewards"][j]))
+            assert flat["terminals"][row] == float(t["terminals"][j])
+    assert {flat[k].dtype for k in ("states", "next_states", "actions", "rtg", "rewards", "terminals")} == {
+        np.dtype(np.float32)
+    }
+    np.testing.assert_array_equal(replay.flatten_replay(trajs, mean, std)["rewards"],
+                                  np.concatenate([t["rewards"] for t in trajs]).astype(np.float32))  # fmt: skip
+
+
+def test_collected_trajectories_record_the_tokens_the_dt_saw_and_the_true_terminals():
+    """IQL's rule (raw rewards, true terminals) on hopper, whose random-policy episodes fall before the time limit."""
+    torch.manual_seed(0)
+    model, mean, std = tiny_dt(3, 2), np.zeros(11, np.float32), np.ones(11, np.float32)
+    trajs, steps = replay.collect_trajectories(model, ENV, 2, 7, 3600.0, 2, mean, std, 1e-3, "cpu")
+    assert steps == sum(len(t["rewards"]) for t in trajs)
     for t in trajs:
-        a, b = odt_td3.hindsight_relabel(dict(t), 0.5), iql.hindsight_relabel(dict(t), 0.5)
-        np.testing.assert_array_equal(a["rtg"], b["rtg"])
-        a, b = odt_td3.with_next_observations(dict(t)), iql.with_next_observations(dict(t))
-        np.testing.assert_array_equal(a["next_observations"], b["next_observations"])
-    assert [id(t) for t in odt_td3.seed_replay(trajs, 3)] == [id(t) for t in iql.seed_replay(trajs, 3)]
-    assert odt_td3.push_fifo([1, 2, 3], [4, 5], 4) == iql.push_fifo([1, 2, 3], [4, 5], 4) == [2, 3, 4, 5]
+        r = t["raw_rewards"].astype(np.float64)
+        np.testing.assert_array_equal(t["rewards"], t["raw_rewards"])
+        expected = 1e-3 * (3600.0 - np.concatenate([[0.0], np.cumsum(r)[:-1]]))  # g_online minus the rewards so far
+        np.testing.assert_allclose(t["rollout_rtg"], expected, rtol=1e-6)
+        np.testing.assert_array_equal(t["observations"][1:], t["next_observations"][:-1])
+        assert len(t["rewards"]) < 1000 and t["terminals"].tolist() == [False] * (len(r) - 1) + [True]  # a fall
+
+
+def test_collected_trajectories_on_a_time_out_mark_the_end_only_where_asked_and_drop_by_the_reward_fn():
+    """ODT+TD3's rule: the RTG tokens drop by the transformed rewards, the last step is terminal; pen only times out."""
+
+    def reward_fn(r):
+        return np.asarray(r, np.float32) / 100.0
+
+    torch.manual_seed(0)
+    cfg = DTConfig(45, 24, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=2)
+    model, mean, std = DecisionTransformer(cfg).eval(), np.zeros(45, np.float32), np.ones(45, np.float32)
+    (t,), _ = replay.collect_trajectories(model, "pen-human-v1", 1, 3, 120.0, 2, mean, std, 1.0, "cpu")
+    assert len(t["rewards"]) == 100 and not t["terminals"].any()  # a time-out is no terminal
+    (t,), _ = replay.collect_trajectories(model, "pen-human-v1", 1, 3, 120.0, 2, mean, std, 1.0, "cpu",
+                                          reward_fn=reward_fn, end_terminal=True)  # fmt: skip
+    assert t["terminals"].tolist() == [False] * 99 + [True]
+    np.testing.assert_array_equal(t["rewards"], reward_fn(t["raw_rewards"]))
+    assert np.abs(t["raw_rewards"]).max() > 0.1  # the transform is visible
+    expected = 120.0 - np.concatenate([[0.0], np.cumsum(t["rewards"].astype(np.float64))[:-1]])
+    np.testing.assert_allclose(t["rollout_rtg"], expected, rtol=1e-6)
+
+
+def test_a_deterministic_dt_explores_with_clipped_gaussian_noise_from_the_rng():
+    model, mean, std = tiny_dt(5, 2, stochastic=False), np.zeros(11, np.float32), np.ones(11, np.float32)
+    plain, _ = replay.collect_trajectories(model, ENV, 2, 7, 3600.0, 2, mean, std, 1e-3, "cpu", explore=False)
+    quiet, _ = replay.collect_trajectories(
+        model, ENV, 2, 7, 3600.0, 2, mean, std, 1e-3, "cpu", rng=np.random.default_rng(0)
+    )
+    for a, b in zip(plain, quiet):  # noise 0: the plain action
+        np.testing.assert_array_equal(a["actions"], b["actions"])
+    noisy, _ = replay.collect_trajectories(model, ENV, 2, 7, 3600.0, 2, mean, std, 1e-3, "cpu",
+                                           exploration_noise=0.5, rng=np.random.default_rng(0))  # fmt: skip
+    first = np.stack([t["actions"][0] for t in plain])  # the first step's plain action of each environment
+    z = np.random.default_rng(0).standard_normal(first.shape)
+    expected = np.clip(first + 0.5 * z, -1.0, 1.0).astype(np.float32)
+    np.testing.assert_array_equal(np.stack([t["actions"][0] for t in noisy]), expected)
+    assert (expected == 1.0).any() or (expected == -1.0).any()  # the clip was exercised
+    assert all(np.abs(t["actions"]).max() <= 1.0 for t in noisy)
+
+
+def test_collect_iteration_rounds_until_min_env_steps_with_consecutive_seeds():
+    model, mean, std = tiny_dt(6, 2), np.zeros(11, np.float32), np.ones(11, np.float32)
+    torch.manual_seed(0)
+    trajs, steps = replay.collect_iteration(model, ENV, 1, 60, 1, 5, 3600.0, 2, mean, std, 1e-3, "cpu")
+    lengths = [len(t["rewards"]) for t in trajs]
+    assert steps == sum(lengths) >= 60 > steps - lengths[-1]  # the round that crosses min_env_steps is the last
+    assert len(trajs) >= 2
+    # round r resets at seed * stride + the episodes before this iteration + r
+    for r, t in enumerate(trajs):
+        envs = BatchEnv(ENV, 1)
+        first_obs = envs.reset(replay.ROLLOUT_SEED_STRIDE + 5 + r)[0]
+        np.testing.assert_array_equal(t["observations"][0], first_obs.astype(np.float32))
+        envs.close()
+    trajs, steps = replay.collect_iteration(model, ENV, 3, 0, 1, 0, 3600.0, 2, mean, std, 1e-3, "cpu")
+    assert len(trajs) == 3 and steps == sum(len(t["rewards"]) for t in trajs)  # one round whatever the minimum

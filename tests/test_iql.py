@@ -1,6 +1,7 @@
 """IQL (iql.py): the critic and actor math with hand values, a trained critic, presets, and resumable runs."""
 
 import csv
+import functools
 import json
 import math
 import os
@@ -85,7 +86,7 @@ def test_critic_loss_targets_come_from_the_target_critic_at_the_data_action_and_
         "states": torch.tensor([[[1.0], [2.0], [3.0]]]),  # [B=1, K=3, obs=1]
         "actions": torch.tensor([[[0.5], [0.5], [-1.0]]]),
         "next_states": torch.tensor([[[2.0], [3.0], [4.0]]]),
-        "critic_rewards": torch.tensor([[1.0, 1.0, 2.0]]),
+        "rewards": torch.tensor([[1.0, 1.0, 2.0]]),
         "terminals": torch.tensor([[0.0, 0.0, 1.0]]),
         "timesteps": torch.tensor([[0, 1, 2]]),
         "mask": torch.tensor([[False, True, True]]),  # position 0 is padding
@@ -112,7 +113,7 @@ def test_trained_critic_learns_q_and_the_upper_expectile_v():
     K = 8
     actions = torch.tensor([-1.0, 1.0] * (K // 2)).view(1, K, 1)
     batch = {"states": torch.ones(1, K, 2), "actions": actions, "next_states": torch.zeros(1, K, 2),
-             "critic_rewards": actions[..., 0], "terminals": torch.ones(1, K), "timesteps": torch.zeros(1, K).long(),
+             "rewards": actions[..., 0], "terminals": torch.ones(1, K), "timesteps": torch.zeros(1, K).long(),
              "mask": torch.ones(1, K, dtype=torch.bool)}  # fmt: skip
     for _ in range(1500):
         loss, _, _ = iql.iql_critic_loss(critic, target, batch, expectile=0.9, gamma=0.99)
@@ -222,9 +223,10 @@ def test_the_critic_sees_the_familys_transformed_rewards_and_the_dt_the_raw_ones
             "rewards": r, "rtg": r[::-1].cumsum()[::-1], "terminals": np.zeros(3)}  # fmt: skip
     for name, expected in (("hammer-human-v1", [0.0, 0.001, 0.2]), ("antmaze-umaze-v2", [-1.0, 0.0, 199.0]),
                            ("walker2d-random-v2", r)):  # fmt: skip
-        flat = iql.flatten_replay([traj], np.zeros(1, np.float32), np.ones(1, np.float32), name)
-        np.testing.assert_allclose(flat["critic_rewards"], expected, rtol=1e-6)
-        assert flat["critic_rewards"].dtype == np.float32
+        reward_fn = functools.partial(iql.critic_rewards, env_id=name)  # as iql.py's main flattens its replay
+        flat = iql.flatten_replay([traj], np.zeros(1, np.float32), np.ones(1, np.float32), reward_fn)
+        np.testing.assert_allclose(flat["rewards"], expected, rtol=1e-6)
+        assert flat["rewards"].dtype == np.float32
         np.testing.assert_allclose(flat["rtg"], [201.0, 201.0, 200.0])  # RTG tokens stay raw
 
 
@@ -273,7 +275,7 @@ def test_replay_seeding_relabeling_and_right_aligned_samples():
     replay = iql.seed_replay(trajs, 2)
     assert [len(t["rewards"]) for t in replay] == [10, 60]  # the best two, ascending by return
     assert [len(t["rewards"]) for t in iql.push_fifo(replay, [trajs[1]], 2)] == [60, 30]
-    flat = iql.flatten_replay(trajs, np.zeros(1, np.float32), np.ones(1, np.float32), "hopper-random-v2")
+    flat = iql.flatten_replay(trajs, np.zeros(1, np.float32), np.ones(1, np.float32))
     batch = iql.sample_segments(flat, 4, 20000, np.random.default_rng(0), "cpu")
     assert batch["mask"][:, -1].all()
     owner = batch["states"][:, -1, 0].numpy()

@@ -13,36 +13,7 @@ from helpers import HOPPER, ROOT, metrics_rows, ok, script_env
 import odt_td3
 from common.envs import DATASETS
 from common.model import DecisionTransformer, DTConfig
-
-# ---- hindsight return relabeling (ODT; paper section 3.1) -------------------------------------
-
-
-def test_hindsight_relabel_uses_the_realised_rewards_and_the_scale():
-    traj = {"rewards": np.array([1.0, 2.0, 3.0], np.float32), "rollout_rtg": np.array([3.6, 3.599, 3.597])}
-    odt_td3.hindsight_relabel(traj, rtg_scale=0.5)
-    # achieved return-to-go: 6, 5, 3, times 0.5
-    np.testing.assert_allclose(traj["rtg"], [3.0, 2.5, 1.5])
-    # the tokens the rollout conditioned on are kept apart and are not what training sees
-    assert not np.allclose(traj["rtg"], traj["rollout_rtg"])
-
-
-def test_collected_trajectories_record_the_online_rtg_tokens_then_relabel():
-    torch.manual_seed(0)
-    model = DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=2))
-    mean, std = np.zeros(11, np.float32), np.ones(11, np.float32)
-    trajs, steps = odt_td3.collect_trajectories(model, "hopper-random-v2", 2, 7, 3600.0, 2, mean, std, 1e-3, "cpu",
-                                                0.1, np.random.default_rng(0))  # fmt: skip
-    assert steps == sum(len(t["rewards"]) for t in trajs)
-    for t in trajs:
-        r = t["rewards"].astype(np.float64)
-        # rollout tokens: g_online minus the rewards so far, scaled
-        expected = 1e-3 * (3600.0 - np.concatenate([[0.0], np.cumsum(r)[:-1]]))
-        np.testing.assert_allclose(t["rollout_rtg"], expected, rtol=1e-5)
-        np.testing.assert_array_equal(t["observations"][1:], t["next_observations"][:-1])
-        odt_td3.hindsight_relabel(t, 1e-3)
-        np.testing.assert_allclose(t["rtg"], 1e-3 * np.cumsum(r[::-1])[::-1], rtol=1e-5)
-        assert t["rtg"][-1] == pytest.approx(1e-3 * r[-1], rel=1e-5)
-
+from common.replay import ROLLOUT_SEED_STRIDE
 
 # ---- the actor loss MSE + alpha * (-Q1) --------------------------------------------------------
 
@@ -154,9 +125,8 @@ def test_pen_rollout_transforms_rewards_scales_rtg_and_ends_terminal():
     model = DecisionTransformer(DTConfig(45, 24, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=2,
                                          stochastic=False))  # fmt: skip
     mean, std = np.zeros(45, np.float32), np.ones(45, np.float32)
-    a = odt_td3.resolve(odt_td3.Args(env_id="pen-human-v1"))
-    trajs, steps = odt_td3.collect_trajectories(model, "pen-human-v1", 1, 3, a.online_rtg, a.eval_context, mean, std,
-                                                a.rtg_scale, "cpu", 0.1, np.random.default_rng(0))  # fmt: skip
+    a = odt_td3.resolve(odt_td3.Args(env_id="pen-human-v1", min_env_steps=0))  # one round: one trajectory
+    trajs, steps = odt_td3.online_rollouts(model, a, mean, std, "cpu", np.random.default_rng(0), 0)
     (t,) = trajs
     assert steps == len(t["rewards"]) == 100  # D4RL's pen episode: 100 steps, a time-out, never a termination
     # the last step of an online trajectory is terminal even though the episode timed out
@@ -166,13 +136,14 @@ def test_pen_rollout_transforms_rewards_scales_rtg_and_ends_terminal():
     # RTG tokens: 1.0 * (120 - the transformed rewards so far)
     expected = 1.0 * (120.0 - np.concatenate([[0.0], np.cumsum(t["rewards"].astype(np.float64))[:-1]]))
     np.testing.assert_allclose(t["rollout_rtg"], expected, rtol=1e-5)
-    # evaluation reports the raw return (the D4RL score is defined on it)
-    returns, lengths = odt_td3.evaluate(model, "pen-human-v1", 1, a.eval_rtg, a.eval_context, mean, std, a.rtg_scale,
-                                        3, "cpu")  # fmt: skip
+    # evaluation is the same rollout without the exploration noise, and reports the raw return (the D4RL score's)
+    a.exploration_noise = 0.0
+    (quiet,), _ = odt_td3.online_rollouts(model, a, mean, std, "cpu", np.random.default_rng(0), 0)
+    assert not np.array_equal(quiet["actions"], t["actions"])  # the noise was there
+    returns, lengths = odt_td3.evaluate(model, "pen-human-v1", 1, a.online_rtg, a.eval_context, mean, std,
+                                        a.rtg_scale, a.seed * ROLLOUT_SEED_STRIDE, "cpu")  # fmt: skip
     assert lengths.tolist() == [100]
-    det, _ = odt_td3.collect_trajectories(model, "pen-human-v1", 1, 3, a.eval_rtg, a.eval_context, mean, std,
-                                          a.rtg_scale, "cpu", 0.0, None, explore=False)  # fmt: skip
-    assert returns[0] == pytest.approx(float(det[0]["raw_rewards"].sum()), rel=1e-5)
+    assert returns[0] == float(np.sum(quiet["raw_rewards"], dtype=np.float64))
 
 
 def test_a_terminal_online_trajectory_stops_the_critic_target_at_its_last_step():
@@ -181,8 +152,8 @@ def test_a_terminal_online_trajectory_stops_the_critic_target_at_its_last_step()
     model = DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=2,
                                          stochastic=False))  # fmt: skip
     mean, std = np.zeros(11, np.float32), np.ones(11, np.float32)
-    trajs, _ = odt_td3.collect_trajectories(model, "hopper-random-v2", 2, 7, 3600.0, 2, mean, std, 1e-3, "cpu", 0.1,
-                                            np.random.default_rng(0))  # fmt: skip
+    a = odt_td3.resolve(odt_td3.Args(env_id="hopper-random-v2", eval_context=2, rollout_envs=2, min_env_steps=0))
+    trajs, _ = odt_td3.online_rollouts(model, a, mean, std, "cpu", np.random.default_rng(0), 0)
     trajs = [odt_td3.hindsight_relabel(t, 1e-3) for t in trajs]
     flat = odt_td3.flatten_replay(trajs, mean, std)
     ends = flat["offsets"] + flat["lengths"] - 1
@@ -388,20 +359,7 @@ def test_the_baselines_model_uses_relu():
     assert odt_td3.Args().activation == "relu"  # their get_args.py: --activation_function relu
 
 
-# ---- the replay ----------------------------------------------------------------------------------
-
-
-def traj_with_return(ret, n=2):
-    return {"rewards": np.full(n, ret / n, np.float32), "id": ret}
-
-
-def test_replay_is_seeded_with_the_best_offline_trajectories_then_fifo():
-    offline = [traj_with_return(r) for r in (5.0, 1.0, 9.0, 3.0, 7.0)]
-    replay = odt_td3.seed_replay(offline, 3)
-    assert [t["id"] for t in replay] == [5.0, 7.0, 9.0]  # the top 3, ascending: the worst leaves first
-    replay = odt_td3.push_fifo(replay, [traj_with_return(-1.0), traj_with_return(-2.0)], 3)
-    assert [t["id"] for t in replay] == [9.0, -1.0, -2.0]
-    assert len(odt_td3.seed_replay(offline, 10)) == 5
+# ---- the replay's samples ----------------------------------------------------------------------------
 
 
 def test_sampling_is_length_proportional_and_right_aligned():
@@ -456,13 +414,12 @@ def test_odt_td3_end_to_end_and_resume_gives_the_same_numbers(tmp_path, cache):
     resumed, out = run_script(["--iterations", "3", "--resume"], tmp_path / "part", cache)
     assert "resumed from" in out and "pretrain " not in out
     assert [r["iteration"] for r in resumed] == [0, 1, 2, 3]
-    # Rollouts continue exactly; the weights agree to float rounding (MKL results depend on memory alignment).
-    for a, b in zip(full, resumed):
-        assert a["env_steps"] == b["env_steps"]
-        assert a["eval/normalized_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-5)
-        if "train/actor_loss" in a:
-            assert a["train/actor_loss"] == pytest.approx(b["train/actor_loss"], rel=1e-4)
-            assert a["train/critic_loss"] == pytest.approx(b["train/critic_loss"], rel=1e-4)
+    # resume is exact: the same rollouts, metrics and weights (DT, critic, both targets) as the uninterrupted run
+    untimed = [[{k: v for k, v in r.items() if not k.startswith("time/")} for r in rows] for rows in (full, resumed)]
+    assert untimed[1] == untimed[0]
+    ends = [torch.load(d / "checkpoint.pt", weights_only=False) for d in (tmp_path / "full", tmp_path / "part")]
+    for key in ("model_state", "critic_state", "critic_target_state", "target_model_state", "optimizer"):
+        helpers.assert_same(ends[1][key], ends[0][key], key)
 
 
 def test_odt_mode_finetunes_a_pretrain_dt_checkpoint(tiny_checkpoint, tmp_path, cache):
@@ -490,27 +447,6 @@ def test_actor_step_schedule_is_one_actor_step_every_interval_critic_steps():
     assert odt_td3.actor_step_schedule(3, 2) == [True, False, True, False, True, False]
     assert odt_td3.actor_step_schedule(2, 3) == [True, False, False, True, False, False]
     assert odt_td3.actor_step_schedule(4, 1) == [True] * 4  # Adroit, AntMaze; and ODT's block
-
-
-def test_rollout_rounds_until_min_env_steps_with_consecutive_seeds():
-    torch.manual_seed(0)
-    model = DecisionTransformer(DTConfig(11, 3, hidden_size=16, n_layer=1, n_head=1, dropout=0.0, max_length=2,
-                                         stochastic=False))  # fmt: skip
-    mean, std = np.zeros(11, np.float32), np.ones(11, np.float32)
-    args = odt_td3.resolve(odt_td3.Args(env_id="hopper-random-v2", eval_context=2, rollout_envs=1, min_env_steps=60))
-    trajs, steps = odt_td3.collect_iteration(model, args, mean, std, "cpu", np.random.default_rng(0), 5)
-    lengths = [len(t["rewards"]) for t in trajs]
-    assert steps == sum(lengths) >= 60 > steps - lengths[-1]  # the round that crosses min_env_steps is the last
-    assert len(trajs) >= 2
-    # round r resets at seed * stride + the episodes before this iteration + r: a lone call gives the first episode
-    seed = args.seed * odt_td3.ROLLOUT_SEED_STRIDE + 5
-    first, _ = odt_td3.collect_trajectories(model, "hopper-random-v2", 1, seed, args.online_rtg, 2, mean, std,
-                                            args.rtg_scale, "cpu", args.exploration_noise,
-                                            np.random.default_rng(0))  # fmt: skip
-    np.testing.assert_array_equal(first[0]["observations"], trajs[0]["observations"])
-    args.min_env_steps = 0  # one round whatever the minimum
-    trajs, steps = odt_td3.collect_iteration(model, args, mean, std, "cpu", np.random.default_rng(0), 0)
-    assert len(trajs) == 1 and steps == len(trajs[0]["rewards"])
 
 
 def update_counts(run_dir):
