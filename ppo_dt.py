@@ -1,19 +1,19 @@
 """PPO-DT: online finetuning of a Decision Transformer with PPO, GAE and a value network.
 
-Follows Algorithm 2 ("Online Finetuning Decision Transformers with PPO"), section 3.3 ("Adapting
-PPO to DTs") and the appendix "Implementation Details of PPO-DT" of "Online Finetuning Decision
-Transformers with Pure RL Gradients" (Luo & Zhu). Each iteration:
+Algorithm 2 of "Online Finetuning Decision Transformers with Pure RL Gradients" (Luo & Zhu), with section 3.3
+("Adapting PPO to DTs") and the appendix "Implementation Details of PPO-DT"; the functions below follow its lines.
+Each iteration:
 
-  1. roll out K_PPO full trajectories with the current stochastic policy at g_online into a FIFO
-     replay of 4 * K_PPO trajectories; no hindsight return relabeling (section 3.1): the RTG tokens
-     trained on are the ones the policy saw (g_online minus the rewards received, times rtg_scale);
-  2. GAE (Eq. gae, gamma 0.99, lambda 0.95) for every step of every buffered trajectory with the
-     current MLP value network V(s); value targets A + V;
-  3. a few optimizer steps, each on n_batch trajectories sampled with p(tau) proportional to |tau|,
-     one random sub-trajectory of c_train consecutive steps from each; advantages normalised over
-     the batch; token-level ratio pi/pi_old with PPO clipping (Eq. ppo_policy), -beta KL(pi || pi_ref)
-     and an adaptive entropy bonus kappa * H with H >= -dim(A); the value network regresses the
-     GAE targets on the same states (Eq. ppocriticloss).
+  line 2     roll out K_PPO full trajectories with the stochastic policy at g_online into a FIFO replay of
+             4 * K_PPO; no hindsight return relabeling (section 3.1): the RTG tokens trained on are the ones the
+             policy saw (g_online minus the rewards received, times rtg_scale);
+  line 3     GAE (Eq. gae, gamma 0.99, lambda 0.95) for every buffered step with the current MLP value network V(s);
+             value targets A + V;
+  lines 4-5  n_batch trajectories with p(tau) ~ |tau|, one random sub-trajectory of c_train steps from each;
+             advantages normalised over the batch;
+  line 6     one optimizer step on them: token-level ratio pi / pi_old with PPO clipping (Eq. ppo_policy),
+             -beta KL(pi || pi_ref) and an entropy bonus kappa * H whose dual step keeps H >= -dim(A); the value
+             network regresses the GAE targets on the same states (Eq. ppocriticloss). Lines 4-6 run n_updates times.
 
 Implementation details with where each comes from: docs/ppo_dt.md.
 
@@ -45,9 +45,9 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
+from common.episodes import Episodes
 from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
 from common.model import (
-    ContextWindow,
     build_optimizer,
     masked_mean,
     policy_on_windows,
@@ -66,7 +66,6 @@ from common.runs import (
     prepare_run_dir,
     write_config,
 )
-from common.state import BatchEnv
 from common.video import record_episode
 
 PRESETS = PPO_DT  # the paper's PPO-DT table, one row per dataset name (common/presets.py)
@@ -77,19 +76,19 @@ VALUE_LAYER_NORM = {"mujoco": False, "adroit": True, "antmaze": True}
 REPLAY_FACTOR = 4  # appendix: "the full-trajectory replay buffer stores 4 times the number ... collected"
 ADV_EPS = 1e-8  # CleanRL's advantage normalisation: (A - mean) / (std + 1e-8)
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
+# Seed s's rollouts of iteration t reset from s * ROLLOUT_SEED_STRIDE + t * k_ppo: apart from seed s + 1's while
+# iterations * k_ppo stays below the stride
 ROLLOUT_SEED_STRIDE = 1_000_003
 # Bound on |log w| before exp (grpo_dt.py holds the same bound): inside [-20, 20] the clipped objective is
 # unchanged; beyond it only A < 0 with w > e^20 changes, from a term that overflows float32 to a constant.
 LOG_RATIO_BOUND = 20.0
-# Divergence guard: a run can diverge without a NaN, and is then as lost. The bounds sit far from both the healthy
-# and the diverging runs measured in docs/ppo_dt.md, "Divergence guard".
-MAX_KL_PER_DIM = 100.0
-"""KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
+# Divergence guard: a run can diverge without a NaN, and is then as lost. Per action dimension, far from both the
+# healthy and the diverging runs measured in docs/ppo_dt.md, "Divergence guard" (which gives each bound's reason):
+MAX_KL_PER_DIM = 100.0  # nats of KL(pi || pi_ref): the means ~14 sigma apart within ref_update_every updates
+# nats, 20x below rho = -dim(A): at log sigma's floor -5 it needs every pre-tanh mean beyond |u| ~ 9, where
+# float32's tanh is +-1: the policy has saturated
 MIN_ENTROPY_PER_DIM = -20.0
-"""entropy estimate, nats per action dimension (20x below rho = -dim(A)): at log sigma's floor -5 it needs
-every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
-RATIO_MEAN_BOUNDS = (1e-2, 1e2)
-"""mean token ratio pi / pi_old over the updates' batches: 1 in expectation under pi_old for any pi"""
+RATIO_MEAN_BOUNDS = (1e-2, 1e2)  # the mean token ratio pi / pi_old is 1 in expectation under pi_old for any pi
 
 
 @dataclass
@@ -113,7 +112,7 @@ class Args:
     save_every: int = 10
     """write a resumable checkpoint every this many iterations (and at the end)"""
     resume: bool = False
-    """continue run_dir's run from its checkpoint; with no checkpoint there yet, start the run there.
+    """continue run_dir's run from its checkpoint (replay included); with no checkpoint yet, start it there.
     Flags must match its config.json except iterations, save/eval frequency, tracking and learning rates"""
     overwrite: bool = False
     """start a new run in a run_dir that holds one: deletes its config.json, metrics.jsonl and checkpoint.pt"""
@@ -126,8 +125,7 @@ class Args:
     pretrain_flags: str = ""
     """extra flags for pretrain_dt.py when it runs here, written with '=': --pretrain-flags='--num-updates 300'"""
     download: bool = False
-    """fetch D4RL's file for --env-id into D4RL's cache (~/.d4rl/datasets) first, unless it is there (needs network);
-    the pretraining reads it there"""
+    """first fetch D4RL's file for --env-id into ~/.d4rl/datasets unless there (needs network); pretraining reads it"""
     iterations: int = 200
     """outer iterations T of Algorithm 2 (paper: unspecified; an argument)"""
     k_ppo: Optional[int] = None
@@ -179,13 +177,12 @@ class Args:
     capture_video: bool = False
     """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
     protocol_context: Optional[int] = None
-    """context C of a second mean-action evaluation on the same episodes, the study's common protocol (with
-    --protocol-rtg; at most the model's K): eval/protocol_*; default off"""
+    """with --protocol-rtg: a second mean-action evaluation at this context (at most the model's K), on the same
+    episodes, at iteration 0 too: the study's common protocol (eval/protocol_*). Default off"""
     protocol_rtg: Optional[float] = None
-    """target return G of that evaluation, raw reward units (with --protocol-context)"""
+    """target return of the --protocol-context evaluation, raw reward units"""
     eval_stochastic: bool = False
-    """also score the policy as its rollouts act (sampled at c_online, g_online, from a generator of its own, so
-    training draws the same numbers): eval/stochastic_score, eval/stochastic_entropy"""
+    """also score the policy as its rollouts act (sampled at c_online, g_online): eval/stochastic_score, _entropy"""
 
     # filled at runtime
     rtg_scale: float = 0.0
@@ -194,21 +191,17 @@ class Args:
 
 def resolve(args: Args) -> Args:
     """Fill every preset field the user left unset (the result is printed and logged)."""
-    spec = get_spec(args.env_id)
-    preset = PRESETS[args.env_id]
+    domain, preset = get_spec(args.env_id).domain, PRESETS[args.env_id]
     for key, value in preset.items():
         if key != "c_offline" and getattr(args, key) is None:
             setattr(args, key, value)
-    if args.c_train is None:
-        # CL_train is the DT's training context; ODT trains online with its offline context (20 on
-        # MuJoCo), so the sub-trajectory length defaults to c_offline. See docs/ppo_dt.md, detail 6.
-        args.c_train = preset["c_offline"]
-    if args.replay_size is None:
-        args.replay_size = REPLAY_FACTOR * args.k_ppo
-    if args.value_hidden is None:
-        args.value_hidden = VALUE_HIDDEN[spec.domain]
-    if args.value_layer_norm is None:
-        args.value_layer_norm = VALUE_LAYER_NORM[spec.domain]
+    # CL_train is the DT's training context; ODT trains online with its offline context (20 on MuJoCo), so the
+    # sub-trajectory length defaults to c_offline (docs/ppo_dt.md, detail 6)
+    derived = {"c_train": preset["c_offline"], "replay_size": REPLAY_FACTOR * args.k_ppo,
+               "value_hidden": VALUE_HIDDEN[domain], "value_layer_norm": VALUE_LAYER_NORM[domain]}  # fmt: skip
+    for key, value in derived.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
     if args.run_dir is None:
         args.run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}")
     return args
@@ -238,9 +231,8 @@ def validate_args(args: Args) -> None:
 class ValueNetwork(nn.Module):
     """Algorithm 2's input V_phi: V(s) on normalised states, 2 hidden layers, SiLU (paper's common table).
 
-    The LayerNorm is parameter-free and sits after each hidden Linear, as in ODT+TD3's critic
-    (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers), whose practice the paper follows on Adroit and AntMaze.
-    """
+    On Adroit and AntMaze the paper follows ODT+TD3's critic (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers):
+    a parameter-free LayerNorm after each hidden Linear."""
 
     def __init__(self, state_dim: int, hidden: int, layer_norm: bool):
         super().__init__()
@@ -261,74 +253,56 @@ class ValueNetwork(nn.Module):
 
 @torch.no_grad()
 def rollout_trajectories(model, env_id, n, seed, g_online, context, state_mean, state_std, rtg_scale, device,
-                         deterministic=False, bf16=False) -> tuple[list[dict], int]:  # fmt: skip
-    """Algorithm 2 line 2: n full trajectories in parallel (one forward per step for all of them).
+                         bf16=False) -> tuple[list[dict], int]:  # fmt: skip
+    """Algorithm 2 line 2: n full trajectories with the sampled action, in parallel (one forward per step).
 
-    Each trajectory keeps, per step, the context window the policy saw (ContextWindow.get_rows),
-    the action, its log-prob at rollout (pi_old), the reward, the observation and the raw RTG
-    token (g_online minus the rewards so far); plus the observation after the last step and
-    whether the episode terminated or was truncated by the time limit. Returns (trajectories,
-    env steps). With ``deterministic`` (evaluation) the mean action is used and nothing per step is kept.
+    Per step each trajectory keeps the context window the policy saw (ContextWindow.get_rows), the action, its
+    rollout log-prob, the reward, the raw observation s_t and the raw RTG token (g_online minus the rewards so far);
+    plus the observation after its last step and whether it terminated or was truncated by the time limit.
+    Returns (trajectories, env steps).
     """
     model.eval()
-    envs = BatchEnv(env_id, n)
-    obs = envs.reset(seed)
-    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n, float(g_online))
-    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
-    keys = ("windows", "actions", "logp", "rewards", "obs", "rtg")
-    steps = [{k: [] for k in keys} for _ in range(n)]
+    eps = Episodes(env_id, n, context, g_online, state_mean, state_std, rtg_scale, device, seed)
+    steps = [{k: [] for k in ("windows", "actions", "logp", "rewards", "obs", "rtg")} for _ in range(n)]
     trajs: list[Optional[dict]] = [None] * n
-    env_steps = 0
-    while envs.alive.any():
-        alive = np.flatnonzero(envs.alive)
-        rows = None if deterministic else window.get_rows(alive)
-        action, logp, _, _ = window.act(model, deterministic=deterministic, amp=bf16)
+    while eps.alive.any():
+        obs, rtg = eps.obs, eps.rtg.copy()  # s_t and its RTG token, before the step
+        rows = eps.window.get_rows(np.flatnonzero(eps.alive))
+        action, logp, _, _ = eps.window.act(model, deterministic=False, amp=bf16)
         action = action.cpu().numpy()
-        window.push_action(alive, action[alive])
-        next_obs, reward, terminated, truncated = envs.step(action)  # finished environments are not stepped
-        env_steps += len(alive)
+        alive, next_obs, reward, terminated, truncated = eps.step(action)
         for k, i in enumerate(alive):
             rec = steps[i]
+            rec["windows"].append({key: v[k] for key, v in rows.items()})
+            rec["actions"].append(action[i])
+            rec["logp"].append(float(logp[i]))
             rec["rewards"].append(reward[i])
-            if not deterministic:
-                rec["windows"].append({key: v[k] for key, v in rows.items()})
-                rec["actions"].append(action[i])
-                rec["logp"].append(float(logp[i]))
-                rec["obs"].append(obs[i])
-                rec["rtg"].append(rtg[i])
+            rec["obs"].append(obs[i])
+            rec["rtg"].append(rtg[i])
             if terminated[i] or truncated[i]:
                 trajs[i] = {"final_obs": next_obs[i].copy(), "terminated": bool(terminated[i]),
                             "truncated": bool(truncated[i] and not terminated[i])}  # fmt: skip
-        rtg[alive] -= reward[alive]
-        obs = np.where(envs.alive[:, None], next_obs, obs)
-        cont = alive[envs.alive[alive]]
-        if len(cont):
-            window.push_step(cont, (next_obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
-    envs.close()
-    for i, rec in enumerate(steps):
-        tr = trajs[i]
+    eps.close()
+    for tr, rec in zip(trajs, steps):
         tr["rewards"] = np.asarray(rec["rewards"], dtype=np.float64)
         tr["return"], tr["length"] = float(tr["rewards"].sum()), len(rec["rewards"])
-        if not deterministic:
-            tr["windows"] = {k: np.stack([w[k] for w in rec["windows"]]) for k in rec["windows"][0]}  # [T, c, ...]
-            tr["actions"] = np.stack(rec["actions"]).astype(np.float32)  # [T, act_dim]
-            tr["rollout_logp"] = np.asarray(rec["logp"], dtype=np.float32)  # [T] the rollout forward's (diagnostic)
-            tr["obs"] = np.stack(rec["obs"])  # [T, obs_dim] raw s_t (before a_t)
-            tr["rtg"] = np.asarray(rec["rtg"])  # [T] raw RTG token, g_online - sum of rewards so far
-    if not deterministic:
-        store_old_log_probs(model, trajs, device)
-    return trajs, env_steps
+        tr["windows"] = {k: np.stack([w[k] for w in rec["windows"]]) for k in rec["windows"][0]}  # [T, c, ...]
+        tr["actions"] = np.stack(rec["actions"]).astype(np.float32)  # [T, act_dim]
+        tr["rollout_logp"] = np.asarray(rec["logp"], dtype=np.float32)  # [T] the rollout forward's (diagnostic)
+        tr["obs"] = np.stack(rec["obs"])  # [T, obs_dim] raw s_t (before a_t)
+        tr["rtg"] = np.asarray(rec["rtg"])  # [T] raw RTG token, g_online - sum of rewards so far
+    store_old_log_probs(model, trajs, device)
+    return trajs, sum(tr["length"] for tr in trajs)
 
 
 @torch.no_grad()
 def store_old_log_probs(model, trajs: list[dict], device) -> None:
-    """Line 2: log pi_old(a_t | context_t) [T] of each trajectory, by the update's own function on the stored inputs.
+    """Line 2: log pi_old(a_t | context_t) [T] of each trajectory as tr["logp"], by the update's own function.
 
-    The update recomputes ``step_log_probs`` on the stored windows and actions, so pi_old is that same
-    function of the same inputs and every token ratio is 1 before an update. The rollout's sample
-    log-prob (pre-tanh) differs from the stored float32 action's by many nats once |mu| > ~6
-    (tests/test_ppo_dt.py, saturated policies). Writes tr["logp"] next to the rollout forward's own tr["rollout_logp"].
+    The update recomputes ``step_log_probs`` on the stored windows and actions, so pi_old is that same function of
+    the same inputs and every token ratio is 1 before an update. The rollout's sample log-prob (pre-tanh, kept as
+    tr["rollout_logp"]) differs from the stored float32 action's by many nats once |mu| > ~6 (tests/test_ppo_dt.py,
+    saturated policies).
     """
     for tr in trajs:
         batch = {f"w_{k}": torch.as_tensor(v, device=device)[None] for k, v in tr["windows"].items()}  # [1, T, c, ..]
@@ -341,9 +315,9 @@ def compute_gae(rewards: np.ndarray, values: np.ndarray, next_value: float, term
                 lam: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Eq. (gae) for one trajectory: A_h = sum_l (gamma lam)^l (r_{h+l} + gamma V(s_{h+l+1}) - V(s_{h+l})).
 
-    rewards [T], values [T] = V(s_0..s_{T-1}); next_value = V(s_T) of the observation after the
-    last step. A trajectory cut by the time limit (truncated) bootstraps from next_value; one that
-    terminated has V = 0 after the terminal step. Returns (advantages [T], value targets A + V [T]).
+    rewards [T], values [T] = V(s_0..s_{T-1}); next_value = V(s_T) of the observation after the last step. A
+    trajectory cut by the time limit (truncated) bootstraps from next_value; one that terminated has V = 0 after the
+    terminal step. Returns (advantages [T], value targets A + V [T]).
     """
     T = len(rewards)
     v_next = np.append(values[1:], 0.0 if terminated else next_value)  # V(s_{h+1}) for h = 0..T-1
@@ -357,12 +331,19 @@ def compute_gae(rewards: np.ndarray, values: np.ndarray, next_value: float, term
 
 
 @torch.no_grad()
+def state_values(value_net, obs: np.ndarray, state_mean: torch.Tensor, state_std: torch.Tensor) -> np.ndarray:
+    """V(s) [N] (float64) of raw observations [N, obs_dim], normalised with the dataset's fixed statistics."""
+    s = (torch.as_tensor(obs, dtype=torch.float32, device=state_mean.device) - state_mean) / state_std
+    return value_net(s).double().cpu().numpy()
+
+
+@torch.no_grad()
 def replay_gae(replay: list[dict], value_fn, gamma: float, lam: float) -> list[dict]:
     """Algorithm 2 line 3: GAE for every step of every buffered trajectory with the current V.
 
-    value_fn maps raw observations [N, obs_dim] (numpy) to values [N] (numpy); all states of the
-    replay (and each trajectory's final next-observation) go through it in one call. Writes
-    ``advantages``, ``targets`` and ``values`` [T] into each trajectory and returns the replay.
+    value_fn (``state_values``) maps raw observations [N, obs_dim] to values [N], numpy; all states of the replay and
+    each trajectory's final next observation go through it in one call. Writes ``advantages``, ``targets`` and
+    ``values`` [T] into each trajectory and returns the replay.
     """
     obs = np.concatenate([np.concatenate([tr["obs"], tr["final_obs"][None]]) for tr in replay])
     values = value_fn(obs)
@@ -382,12 +363,25 @@ def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
     return float("nan") if var == 0 else float(1.0 - np.var(target - pred) / var)
 
 
+def replay_statistics(replay: list[dict], new_trajs: list[dict]) -> dict:
+    """Line 3's diagnostics over the replay after GAE, and the new steps' rollout vs stored log-prob gap."""
+    all_adv = np.concatenate([tr["advantages"] for tr in replay])
+    all_values = np.concatenate([tr["values"] for tr in replay])
+    all_targets = np.concatenate([tr["targets"] for tr in replay])
+    return {
+        "gae/advantage_mean": float(all_adv.mean()), "gae/advantage_std": float(all_adv.std()),
+        "gae/value_mean": float(all_values.mean()), "gae/target_mean": float(all_targets.mean()),
+        "gae/explained_variance": explained_variance(all_values, all_targets),
+        "replay/trajectories": len(replay), "replay/steps": int(sum(tr["length"] for tr in replay)),
+        "replay/truncated_fraction": float(np.mean([tr["truncated"] for tr in replay])),
+        "diag/rollout_logp_mismatch": float(max(np.abs(t["rollout_logp"] - t["logp"]).max() for t in new_trajs)),
+    }  # fmt: skip
+
+
 def sample_sub_trajectories(replay: list[dict], n_batch: int, length: int, rng: np.random.Generator) -> list:
-    """Algorithm 2 lines 4-5: n_batch trajectories with p(tau) = |tau| / sum |tau| (with replacement), and
-    one sub-trajectory of ``length`` consecutive steps from each, its start uniform over the valid
-    starts. Returns (trajectory index, start, stop) triples; a trajectory shorter than ``length`` is
-    taken whole (padded and masked later).
-    """
+    """Algorithm 2 lines 4-5: n_batch trajectories with p(tau) = |tau| / sum |tau| (with replacement), and one
+    sub-trajectory of ``length`` consecutive steps from each, its start uniform over the valid starts. Returns
+    (trajectory index, start, stop) triples; a trajectory shorter than ``length`` is taken whole (padded, masked)."""
     lengths = np.array([tr["length"] for tr in replay], dtype=np.float64)
     picked = rng.choice(len(replay), size=n_batch, replace=True, p=lengths / lengths.sum())
     out = []
@@ -441,10 +435,9 @@ def step_log_probs(model, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torc
 def ppo_clip_objective(logp_new, logp_old, adv, mask, clip_eps: float):
     """Eq. (ppo_policy): token-level ratio w = exp(log pi - log pi_old), min(w A, clip(w, 1-eps, 1+eps) A).
 
-    logp_new, logp_old, adv, mask: [B, L]. The surrogate is averaged over each sub-trajectory's valid
-    steps, then over the batch (the 1/(|B| |tau|) of the equation). Returns (objective, ratio [B, L],
-    clip fraction, CleanRL's approx KL mean((w - 1) - log w)). log w is clamped to +-LOG_RATIO_BOUND
-    before exp, so no ratio overflows.
+    logp_new, logp_old, adv, mask: [B, L]; log w is clamped to +-LOG_RATIO_BOUND before exp. The surrogate is
+    averaged over each sub-trajectory's valid steps, then over the batch (the 1/(|B| |tau|) of the equation).
+    Returns (objective, ratio [B, L], clip fraction, CleanRL's approx KL mean((w - 1) - log w)).
     """
     m = mask.to(logp_new.dtype)
     log_ratio = ((logp_new - logp_old) * m).clamp(-LOG_RATIO_BOUND, LOG_RATIO_BOUND)
@@ -469,12 +462,11 @@ def ppo_update_step(model, ref_model, value_net, optimizer, kappa_optimizer, val
                     where: str = "an update") -> dict:  # fmt: skip
     """Algorithm 2 line 6, one policy step and one value step on a batch of sub-trajectories; returns statistics.
 
-    Policy: loss = -surrogate + beta KL(pi || pi_ref) - kappa H (Eq. ppo_policy: token-level ratio,
-    clip args.clip_eps, advantages normalised over the batch; kappa detached), its gradient norm clipped
-    at args.grad_clip over the policy's own parameters (not kappa). Dual step: log kappa descends
-    kappa (H - rho), so kappa grows while H < rho and shrinks while H > rho; kappa's gradient is then
-    cleared. Value: Eq. (ppocriticloss) on the batch's states (normalised by the state_mean, state_std
-    tensors), targets A + V from GAE.
+    Policy: loss = -surrogate + beta KL(pi || pi_ref) - kappa H (Eq. ppo_policy: token-level ratio, clip
+    args.clip_eps, advantages normalised over the batch; kappa detached), its gradient norm clipped at args.grad_clip
+    over the policy's own parameters (not kappa). Dual step: log kappa descends kappa (H - rho), so kappa grows while
+    H < rho and shrinks while H > rho; kappa's gradient is then cleared. Value: Eq. (ppocriticloss) on the batch's
+    states (normalised by the state_mean, state_std tensors), targets A + V from GAE.
     """
     step_mask = batch["step_mask"]  # [B, L]
     m = step_mask.float()
@@ -539,35 +531,48 @@ def update_iteration(model, ref_model, value_net, optimizer, kappa_optimizer, va
     return {f"train/{k}": float(np.mean(v)) for k, v in upd.items() if v}, n_policy_updates
 
 
-def replay_statistics(replay: list[dict], new_trajs: list[dict]) -> dict:
-    """Line 3's diagnostics over the replay after GAE, and the new steps' rollout vs stored log-prob gap."""
-    all_adv = np.concatenate([tr["advantages"] for tr in replay])
-    all_values = np.concatenate([tr["values"] for tr in replay])
-    all_targets = np.concatenate([tr["targets"] for tr in replay])
-    return {
-        "gae/advantage_mean": float(all_adv.mean()), "gae/advantage_std": float(all_adv.std()),
-        "gae/value_mean": float(all_values.mean()), "gae/target_mean": float(all_targets.mean()),
-        "gae/explained_variance": explained_variance(all_values, all_targets),
-        "replay/trajectories": len(replay), "replay/steps": int(sum(tr["length"] for tr in replay)),
-        "replay/truncated_fraction": float(np.mean([tr["truncated"] for tr in replay])),
-        "diag/rollout_logp_mismatch": float(max(np.abs(t["rollout_logp"] - t["logp"]).max() for t in new_trajs)),
-    }  # fmt: skip
-
-
-def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
-             bf16) -> np.ndarray:  # fmt: skip
-    """After each iteration's updates (paper section 4): n_episodes with the mean action; returns their raw returns."""
-    trajs, _ = rollout_trajectories(model, env_id, n_episodes, seed, target_return, context, state_mean, state_std,
-                                    rtg_scale, device, deterministic=True, bf16=bf16)  # fmt: skip
-    return np.array([t["return"] for t in trajs])
-
-
 def divergence_bounds(stats: dict, target_entropy: float) -> dict:
     """``check_diverged``'s (value, low, high) for one iteration's logged statistics (None: no update ran)."""
     act_dim = -target_entropy
     return {"train/kl_ref": (stats.get("train/kl_ref"), None, MAX_KL_PER_DIM * act_dim),
             "train/entropy": (stats.get("train/entropy"), MIN_ENTROPY_PER_DIM * act_dim, None),
             "train/ratio_mean": (stats.get("train/ratio_mean"), *RATIO_MEAN_BOUNDS)}  # fmt: skip
+
+
+@torch.no_grad()
+def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device,
+             bf16) -> np.ndarray:  # fmt: skip
+    """After each iteration's updates (paper section 4): n_episodes with the mean action; returns their raw returns,
+    each summed at its episode's end as a rollout's "return" is (one episode, the same float64 sum)."""
+    model.eval()
+    eps = Episodes(env_id, n_episodes, context, target_return, state_mean, state_std, rtg_scale, device, seed)
+    rewards: list[list] = [[] for _ in range(n_episodes)]
+    while eps.alive.any():
+        action = eps.window.act(model, deterministic=True, amp=bf16)[0].cpu().numpy()
+        alive, _, reward, _, _ = eps.step(action)
+        for i in alive:
+            rewards[i].append(reward[i])
+    eps.close()
+    return np.array([np.asarray(r, dtype=np.float64).sum() for r in rewards])
+
+
+def evaluate_policy(model, args, spec, state_mean, state_std, device, where: str) -> dict:
+    """The logged evaluation: ``evaluate`` at (g_online, c_online) from seeds seed + EVAL_SEED_OFFSET, ..."""
+    returns = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean, state_std,
+                       args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
+    check_finite(where, eval_return=returns)  # nothing non-finite is logged
+    score = spec.normalized_score(returns)
+    return {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
+            "eval/return": float(returns.mean())}  # fmt: skip
+
+
+def protocol_metrics(model, args, spec, state_mean, state_std, device, iteration: int) -> dict:
+    """The study's protocol (common/evaluation.py), {} without its flags: the mean action at (protocol_context,
+    protocol_rtg) and the sampled policy at (c_online, g_online), on the native evaluation's episode seeds."""
+    stochastic = (args.c_online, args.g_online) if args.eval_stochastic else None
+    return protocol_evaluations(model, args.env_id, spec.normalized_score, args.eval_episodes,
+                                args.seed + EVAL_SEED_OFFSET, iteration, state_mean, state_std, args.rtg_scale, device,
+                                args.protocol_context, args.protocol_rtg, stochastic, bf16=args.bf16)  # fmt: skip
 
 
 if __name__ == "__main__":
@@ -592,7 +597,7 @@ if __name__ == "__main__":
     rng = np.random.default_rng(args.seed)
     run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
 
-    # ALGO LOGIC: the pretrained policy, its fixed state statistics, the value network, optimizers
+    # ALGO LOGIC: Algorithm 2's inputs: the pretrained policy with its fixed state statistics, the value network
     model, pre = load_checkpoint(ckpt_file, device)
     if pre["dataset"] != args.env_id:
         sys.exit(f"error: checkpoint {ckpt_file} was pretrained on {pre['dataset']}, not {args.env_id}")
@@ -602,6 +607,7 @@ if __name__ == "__main__":
         sys.exit(f"error: {ckpt_file} holds a {model.cfg.backbone} model; PPO-DT finetunes DTs only (see grpo_dt.py)")
     state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
     state_std = np.asarray(pre["state_std"], dtype=np.float32)
+    mean_t, std_t = torch.as_tensor(state_mean, device=device), torch.as_tensor(state_std, device=device)
     args.rtg_scale = float(pre["rtg_scale"])
     model.set_dropout(0.0)  # paper: dropout disabled in finetuning
     with torch.no_grad():
@@ -613,23 +619,6 @@ if __name__ == "__main__":
     value_net = ValueNetwork(spec.obs_dim, args.value_hidden, args.value_layer_norm).to(device)
     value_optimizer = torch.optim.AdamW(value_net.parameters(), lr=args.value_learning_rate,
                                         weight_decay=args.value_weight_decay)  # fmt: skip
-    mean_t = torch.as_tensor(state_mean, device=device)
-    std_t = torch.as_tensor(state_std, device=device)
-
-    def protocol(iteration: int) -> dict:
-        """The study's protocol evaluations (common/evaluation.py) on the native one's episodes; {} when off."""
-        stochastic = (args.c_online, args.g_online) if args.eval_stochastic else None
-        return protocol_evaluations(
-            model, args.env_id, spec.normalized_score, args.eval_episodes, args.seed + EVAL_SEED_OFFSET, iteration,
-            state_mean, state_std, args.rtg_scale, device, args.protocol_context, args.protocol_rtg, stochastic,
-            bf16=args.bf16,
-        )  # fmt: skip
-
-    def value_fn(obs: np.ndarray) -> np.ndarray:
-        """V on raw observations [N, obs_dim], normalised with the dataset's fixed statistics."""
-        s = (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean_t) / std_t
-        return value_net(s).double().cpu().numpy()
-
     print("resolved config:", json.dumps(asdict(args)))
     write_config(args)  # the resolved preset, next to the metrics, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
@@ -651,15 +640,11 @@ if __name__ == "__main__":
         env_steps, n_policy_updates = ck["env_steps"], ck["n_policy_updates"]
 
     if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
-        returns = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
-                           state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
-        check_finite("iteration 0", eval_return=returns)  # nothing non-finite is logged
-        score = float(spec.normalized_score(returns).mean())
-        print(f"pretrained policy: normalized score {score:.2f}, return {returns.mean():.1f}")
-        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": score, "eval/return": float(returns.mean()),
-                 **protocol(0)})  # fmt: skip
+        ev = evaluate_policy(model, args, spec, state_mean, state_std, device, "iteration 0")
+        print(f"pretrained policy: normalized score {ev['eval/normalized_score']:.2f}, return {ev['eval/return']:.1f}")
+        run.log({"iteration": 0, "env_steps": 0, **ev, **protocol_metrics(model, args, spec, state_mean, state_std,
+                                                                       device, 0)})  # fmt: skip
 
-    nan = float("nan")
     for iteration in range(start_iter + 1, args.iterations + 1):
         times = {}
 
@@ -676,7 +661,7 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: line 3, GAE for every buffered step with the current V (Eq. gae)
         t0 = time.time()
-        replay_gae(replay, value_fn, args.gamma, args.gae_lambda)
+        replay_gae(replay, lambda obs: state_values(value_net, obs, mean_t, std_t), args.gamma, args.gae_lambda)
         stats = replay_statistics(replay, new_trajs)
         times["gae"] = time.time() - t0
 
@@ -693,28 +678,22 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
         t0 = time.time()
-        returns = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
-                           state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
-        check_finite(f"iteration {iteration}", eval_return=returns)
+        evaluation = evaluate_policy(model, args, spec, state_mean, state_std, device, f"iteration {iteration}")
         times["eval"] = time.time() - t0
-        score = spec.normalized_score(returns)
-        extra = protocol(iteration)  # after the native evaluation, from RNG streams of its own
+        evaluation.update(protocol_metrics(model, args, spec, state_mean, state_std, device, iteration))  # no RNG used
 
         # TRY NOT TO MODIFY: logging and checkpoints
-        row = {"iteration": iteration, "env_steps": env_steps, "eval/normalized_score": float(score.mean()),
-               "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
+        row = {"iteration": iteration, "env_steps": env_steps, **evaluation,
                "rollout/return": float(np.mean([t["return"] for t in new_trajs])),
                "rollout/length": float(np.mean([t["length"] for t in new_trajs])),
-               **stats, **extra, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
+               **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
         run.log(row)
         print(
-            f"iter {iteration}/{args.iterations}  score {score.mean():6.2f}  return {returns.mean():8.1f}  "
-            f"env_steps {env_steps}  rollout {row['rollout/return']:7.1f}  "
-            f"ratio {stats.get('train/ratio_mean', nan):.3f}  clip {stats.get('train/clip_frac', nan):.2f}  "
-            f"kl {stats.get('train/approx_kl', nan):.4f}  H {stats.get('train/entropy', nan):.2f}  "
-            f"kappa {stats.get('train/kappa', nan):.3f}  vloss {stats.get('train/value_loss', nan):.3f}  "
-            f"ev {stats['gae/explained_variance']:.2f}  "
-            f"time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
+            f"iter {iteration}/{args.iterations}  score {row['eval/normalized_score']:6.2f}  "
+            f"return {row['eval/return']:8.1f}  env_steps {env_steps}  rollout {row['rollout/return']:7.1f}  "
+            f"ratio {row['train/ratio_mean']:.3f}  clip {row['train/clip_frac']:.2f}  kl {row['train/approx_kl']:.4f}  "
+            f"H {row['train/entropy']:.2f}  kappa {row['train/kappa']:.3f}  vloss {row['train/value_loss']:.3f}  "
+            f"ev {row['gae/explained_variance']:.2f}  time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
             run.save(

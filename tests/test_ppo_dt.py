@@ -1,10 +1,14 @@
-"""PPO-DT's pieces (ppo_dt.py) with values that can fail, and a resumable end-to-end run."""
+"""PPO-DT's pieces (ppo_dt.py) with values that can fail, and an end-to-end run killed and resumed."""
 
 import copy
 import csv
 import json
 import math
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -126,6 +130,18 @@ def test_value_loss_regresses_the_gae_target():
     assert loss.item() == pytest.approx(float(np.mean((np.array([0.0, 1.0, 2.0]) - target) ** 2)), rel=1e-6)
     # at the target the loss is zero
     assert ppo_dt.value_loss(tgt, tgt, mask).item() == 0.0
+
+
+def test_state_values_normalise_raw_observations_with_the_fixed_statistics():
+    torch.manual_seed(0)
+    net = ppo_dt.ValueNetwork(3, 8, layer_norm=False)
+    obs = np.array([[1.0, 2.0, 3.0], [-1.0, 0.0, 5.0]])  # float64, as the environments return them
+    mean, std = torch.tensor([1.0, 0.0, -1.0]), torch.tensor([2.0, 1.0, 4.0])
+    values = ppo_dt.state_values(net, obs, mean, std)
+    normalised = torch.tensor([[0.0, 2.0, 1.0], [-1.0, 0.0, 1.5]])  # (obs - mean) / std by hand, exact in float32
+    with torch.no_grad():
+        assert values.dtype == np.float64 and values.tolist() == net(normalised).double().tolist()
+        assert not np.allclose(values, net(torch.as_tensor(obs, dtype=torch.float32)).double().numpy())
 
 
 def test_explained_variance():
@@ -259,7 +275,20 @@ def run_ppo(extra, run_dir):
     return metrics_rows(run_dir), out.stdout
 
 
-def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path):
+def same(a, b) -> bool:
+    """Bitwise equality of checkpoint contents: tensors, arrays, and dicts / lists / scalars of them."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if torch.is_tensor(a):
+        return torch.is_tensor(b) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    return a == b
+
+
+def test_end_to_end_and_a_killed_run_resumed_gives_the_same_numbers(tiny_checkpoint, tmp_path):
     full, stdout = run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "3"], tmp_path / "full")
     assert [r["iteration"] for r in full] == [0, 1, 2, 3]
     assert 0 < full[1]["env_steps"] < full[2]["env_steps"] < full[3]["env_steps"]
@@ -274,21 +303,33 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
     assert (config["k_ppo"], config["replay_size"], config["kappa_init"], config["rtg_scale"]) == (2, 8, 0.04, 1e-3)
     ck = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)
     assert ck["iteration"] == 3 and len(ck["replay"]) == 6 and "value_state" in ck
-    # interrupted after 2 iterations (checkpoint every iteration), then resumed to 3
-    run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "2", "--save-every", "1"], tmp_path / "part")
-    resumed, _ = run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "3", "--resume"], tmp_path / "part")
-    assert [r["iteration"] for r in resumed] == [0, 1, 2, 3]
-    # Bitwise: every logged number but the timings, the policy's and the value net's weights
+    # the same run killed (SIGKILL: no clean-up of its own) in iteration 2, once iteration 1's checkpoint is written
+    part = tmp_path / "part"
+    flags = [*SMALL, "--pretrained-path", tiny_checkpoint, "--run-dir", str(part), "--iterations", "3"]
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "ppo_dt.py"), *flags, "--save-every", "1"], cwd=ROOT,
+                            env=script_env(tmp_path / "puredt_cache"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline and not (part / "checkpoint.pt").exists():
+        time.sleep(0.02)
+    proc.kill()
+    assert proc.wait() == -signal.SIGKILL  # killed in the middle, not finished
+    assert torch.load(part / "checkpoint.pt", weights_only=False)["iteration"] < 3
+    resumed, stdout = run_ppo(["--pretrained-path", tiny_checkpoint, "--iterations", "3", "--resume"], part)
+    assert "resumed from" in stdout and [r["iteration"] for r in resumed] == [0, 1, 2, 3]
+    # Bitwise: every logged number but the timings, and everything in the checkpoint
     for a, b in zip(full, resumed):
         assert {k: v for k, v in a.items() if not k.startswith("time/")} == {
             k: v for k, v in b.items() if not k.startswith("time/")
         }
     assert "train/value_loss" in full[3] and "eval/normalized_score" in full[3]  # the numbers compared include these
-    resumed_ck = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)
-    for state in ("model_state", "value_state"):
-        assert ck[state].keys() == resumed_ck[state].keys()
-        for key in ck[state]:
-            assert torch.equal(ck[state][key], resumed_ck[state][key]), (state, key)
+    resumed_ck = torch.load(part / "checkpoint.pt", weights_only=False)
+    assert {"value_state", "value_optimizer", "kappa_optimizer", "replay", "numpy_rng", "torch_rng"} <= ck.keys()
+    for c in (ck, resumed_ck):
+        del c["args"]["run_dir"], c["args"]["resume"]  # the two runs' own folders, and the flag that resumed one
+    assert ck.keys() == resumed_ck.keys() and all(same(ck[k], resumed_ck[k]) for k in ck), [
+        k for k in ck if not same(ck[k], resumed_ck.get(k))
+    ]
 
 
 # ---- ratios exactly 1 before an update, bounded ratios, the update step with hand values -----------------
@@ -429,7 +470,7 @@ def schedule_case(n_updates, ref_update_every, done_before):
     before, ref = copy.deepcopy(model), copy.deepcopy(model)
     value_net, opt, kopt, vopt = make_ppo(model, args)
     zero, one = torch.zeros(11), torch.ones(11)
-    ppo_dt.replay_gae(trajs, lambda o: value_net(torch.as_tensor(o, dtype=torch.float32)).double().numpy(), 0.99, 0.95)
+    ppo_dt.replay_gae(trajs, lambda o: ppo_dt.state_values(value_net, o, zero, one), 0.99, 0.95)
     torch.manual_seed(0)
     out = ppo_dt.update_iteration(model, ref, value_net, opt, kopt, vopt, trajs, args, np.random.default_rng(0), -3.0,
                                   zero, one, "cpu", done_before, 1)  # fmt: skip
@@ -465,19 +506,6 @@ def test_rollout_windows_carry_timesteps_0_to_t_minus_1():
 
 
 # ---- the study's protocol: --protocol-context / --protocol-rtg and --eval-stochastic ---------------------
-
-
-def same(a, b) -> bool:
-    """Bitwise equality of checkpoint contents: tensors, arrays, and dicts / lists / scalars of them."""
-    if isinstance(a, dict):
-        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)):
-        return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
-    if torch.is_tensor(a):
-        return torch.is_tensor(b) and a.dtype == b.dtype and torch.equal(a, b)
-    if isinstance(a, np.ndarray):
-        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
-    return a == b
 
 
 def test_protocol_flags_change_no_training_value_and_score_the_native_protocol_as_the_native_evaluation(
