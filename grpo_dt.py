@@ -46,9 +46,10 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
+from common.episodes import Episodes
 from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
 from common.model import (
-    ContextWindow,
+    ContextWindow,  # noqa: F401  (read by benchmarks/bench_iteration.py)
     action_variance,
     build_optimizer,
     fill_predicted_return,
@@ -74,23 +75,22 @@ from common.video import record_episode
 
 PRESETS = GRPO_DT  # the paper's GRPO-DT table, one row per dataset name (common/presets.py)
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
+# Reset seeds of seed s: its full rollouts reset from s * ROLLOUT_SEED_STRIDE + iteration * n_full, the full-trajectory
+# ablation's group starts from s * ROLLOUT_SEED_STRIDE + FULL_TRAJECTORY_SEED_OFFSET + iteration * n_traj_sample: apart
+# while iterations * n_full stays below the offset, and apart from seed s + 1's (the stride exceeds both ranges)
 ROLLOUT_SEED_STRIDE = 1_000_003
-# Reset seeds of the full-trajectory ablation's group starts: seed * ROLLOUT_SEED_STRIDE + this + iteration *
-# n_traj_sample, apart from the full rollouts' seed * ROLLOUT_SEED_STRIDE + iteration * n_full (for iterations * n_full
-# below it) and from the next seed's (the stride is larger than both ranges)
 FULL_TRAJECTORY_SEED_OFFSET = 500_000
 # Bound on |log w| before exp: a sequence log-ratio sums L_traj x dim(A) terms and exp overflows float32 above
 # 88.7 nats. Beyond +-20 only A < 0 with w > e^20 changes (A > 0 there is clipped already, w < e^-20 has a gradient
 # below 2e-9 |A|): a constant -e^20 |A| with no gradient, as dual-clip PPO (Ye et al. 2020) treats such terms.
 LOG_RATIO_BOUND = 20.0
-# Divergence guard: a run can diverge without a NaN. Measured iteration means on hopper (docs/grpo_dt.md,
-# "Divergence guard"): healthy runs KL <= 4.4e-5, entropy >= -0.27; at learning rate 1e3 KL 1.6e12 to 2.5e16,
-# entropy -1.8e6 to -4.3e8. The bounds (300, -60 for dim(A) 3) sit far from both.
-MAX_KL_PER_DIM = 100.0
-"""KL(pi || pi_ref), nats per action dimension: the means ~14 sigma apart within ref_update_every updates"""
+# Divergence guard, per action dimension: a run can diverge without a NaN. Measured iteration means on hopper
+# (docs/grpo_dt.md, "Divergence guard"): healthy runs KL <= 4.4e-5, entropy >= -0.27; at learning rate 1e3 KL 1.6e12
+# to 2.5e16, entropy -1.8e6 to -4.3e8. The bounds (300, -60 for dim(A) 3) sit far from both.
+MAX_KL_PER_DIM = 100.0  # nats of KL(pi || pi_ref): the means ~14 sigma apart within ref_update_every updates
+# nats of entropy, 20x below rho = -dim(A): at log sigma's floor -5 it needs every pre-tanh mean beyond |u| ~ 9,
+# where float32's tanh is +-1: the policy has saturated
 MIN_ENTROPY_PER_DIM = -20.0
-"""entropy estimate, nats per action dimension (20x below rho = -dim(A)): at log sigma's floor -5 it needs
-every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
 
 
 @dataclass
@@ -127,8 +127,7 @@ class Args:
     pretrain_flags: str = ""
     """extra flags for pretrain_dt.py when it runs here, written with '=': --pretrain-flags='--num-updates 300'"""
     download: bool = False
-    """fetch D4RL's file for --env-id into D4RL's cache (~/.d4rl/datasets) first, unless it is there (needs network);
-    the pretraining reads it there"""
+    """first fetch D4RL's file for --env-id into ~/.d4rl/datasets unless there (needs network); pretraining reads it"""
     iterations: int = 200
     """outer iterations T of Algorithm 1 (paper: unspecified; an argument)"""
     n_full: Optional[int] = None
@@ -189,8 +188,7 @@ class Args:
     bf16: bool = False
     """bf16 autocast for rollout forwards (the stored old log-probs always come from the update's fp32 forward)"""
     capture_video: bool = False
-    """if toggled, writes one evaluation episode as a GIF to run_dir/videos: pretrained.gif, best.gif (at each new
-    best score) and final.gif"""
+    """if toggled, an evaluation episode as a GIF in run_dir/videos: pretrained, best (at each new best), final"""
 
     # Ablations (paper Figs. hindsight-relabel and ablation); defaults are the paper's choices
     hindsight_relabel: bool = False
@@ -254,8 +252,7 @@ def validate_args(args: Args) -> None:
     if args.pretrained_path is not None:
         ckpt = check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=("rtg_scale",))
         context = ckpt["model_config"]["max_length"]
-    problem = check_protocol(args.protocol_context, args.protocol_rtg, context)
-    if problem:
+    if problem := check_protocol(args.protocol_context, args.protocol_rtg, context):
         raise UserError(problem)
 
 
@@ -266,55 +263,47 @@ def discounted_sum(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return (rewards * gamma ** np.arange(rewards.shape[-1])).sum(-1)
 
 
-def rollout(model, envs, window, obs, rtg, n_steps, n_sampled, gamma, state_mean, state_std, rtg_scale,
-            bf16=False, record_snapshots=False, until_done=False):  # fmt: skip
-    """Step all environments of ``envs`` together: n_sampled sampled steps, then mean-action steps.
+def rollout(model, eps: Episodes, n_steps, n_sampled, gamma, bf16=False, record_snapshots=False, until_done=False):
+    """Step the episodes of ``eps`` (their windows hold each context) together: n_sampled sampled, then mean steps.
 
-    The window must already hold each environment's context (newest step = current obs, RTG).
-    One batched forward per step for all environments; finished ones are masked out by
-    ``envs.alive``. Runs n_steps steps (or until every environment is done with ``until_done``).
-    Returns a dict of per-step records for the sampled steps (windows, actions, log-probs, step
-    mask, raw RTG tokens; snapshots too with ``record_snapshots``), plus the discounted reward
-    [N], the undiscounted return [N], the raw RTG token after the last step [N] and the env steps.
+    One batched forward per step for the environments still alive; n_steps steps, or until every episode has ended
+    with ``until_done``. Returns the records of the sampled steps (windows, actions, log-probs, step mask, raw RTG
+    tokens, obs; snapshots with ``record_snapshots``), the discounted reward [n] of the first n_steps steps, the
+    return [n], the raw RTG after the last step [n] and the env steps.
     """
-    n = envs.n
+    n = eps.n
     rec = {"windows": [], "actions": [], "logp": [], "step_mask": [], "rtg": [], "snapshots": [], "obs": []}
     rewards, env_steps, t = [], 0, 0
-    while envs.alive.any() and (until_done or t < n_steps):
-        alive = np.flatnonzero(envs.alive)
+    while eps.alive.any() and (until_done or t < n_steps):
+        alive = np.flatnonzero(eps.alive)
         sampled = t < n_sampled
         if sampled:
-            rec["step_mask"].append(envs.alive.copy())
-            rec["rtg"].append(rtg.copy())
-            rec["obs"].append(obs.copy())
+            rec["step_mask"].append(eps.alive.copy())
+            rec["rtg"].append(eps.rtg.copy())
+            rec["obs"].append(eps.obs.copy())
             if record_snapshots:  # {environment index: snapshot} of the state before this step's action
-                rec["snapshots"].append(dict(zip(alive.tolist(), envs.snapshots(alive))))
+                rec["snapshots"].append(dict(zip(alive.tolist(), eps.envs.snapshots(alive))))
         # forward only the environments still alive (early in training most Hopper groups fall)
-        alive_action, alive_logp, _, _ = window.act(model, deterministic=not sampled, amp=bf16, rows=alive)
+        alive_action, alive_logp, _, _ = eps.window.act(model, deterministic=not sampled, amp=bf16, rows=alive)
         if sampled:  # read after act: a Reinformer's act wrote the R_hat_t it conditioned on into the window
-            rec["windows"].append(window.get_rows(np.arange(n)))
-        action = np.zeros((n, window.actions.shape[-1]), dtype=np.float32)
+            rec["windows"].append(eps.window.get_rows(np.arange(n)))
+        action = np.zeros((n, eps.envs.act_dim), dtype=np.float32)
         action[alive] = alive_action.cpu().numpy()
         if sampled:
             logp = np.zeros(n, dtype=np.float32)
             logp[alive] = alive_logp.cpu().numpy()
             rec["actions"].append(action)
             rec["logp"].append(logp)
-        window.push_action(alive, action[alive])
-        was_alive = envs.alive.copy()
-        obs, reward, _, _ = envs.step(action)  # finished environments are not stepped
+        was_alive = eps.alive.copy()
+        _, _, reward, _, _ = eps.step(action)  # the RTG drops by the reward, the windows of the live rows roll
         rewards.append(np.where(was_alive, reward, 0.0))
         env_steps += len(alive)
-        rtg[alive] -= reward[alive]
-        cont = alive[envs.alive[alive]]
-        if len(cont):
-            window.push_step(cont, (obs[cont] - state_mean) / state_std, rtg[cont] * rtg_scale)
         t += 1
     rewards = np.stack(rewards, axis=1) if rewards else np.zeros((n, 0))
     # the score covers the first n_steps steps even when the rollout went on (hindsight ablation)
     rec["discounted"] = discounted_sum(rewards[:, :n_steps] if n_steps else rewards, gamma)
     rec["return"] = rewards.sum(1)
-    rec["final_rtg"] = rtg.copy()
+    rec["final_rtg"] = eps.rtg.copy()
     rec["env_steps"] = env_steps
     return rec
 
@@ -323,17 +312,12 @@ def collect_full_trajectories(model, env_id, n, seed, g_online, context, state_m
                               bf16=False) -> tuple[list[dict], int]:  # fmt: skip
     """Algorithm 1 line 2: n full trajectories with the current stochastic policy at g_online.
 
-    Each trajectory keeps, per step, what a reset needs: the environment snapshot, the context
-    window the policy saw, the raw RTG token used (g_online minus rewards so far) and the action.
+    Each keeps, per step, what a reset needs: the environment snapshot, the context window the policy saw, the raw
+    RTG token used (g_online minus rewards so far) and the action.
     """
-    envs = BatchEnv(env_id, n)
-    obs = envs.reset(seed)
-    window = ContextWindow(n, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n, float(g_online))
-    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * rtg_scale)
-    rec = rollout(model, envs, window, obs, rtg, 0, 10**9, 1.0, state_mean, state_std, rtg_scale, bf16,
-                  record_snapshots=True, until_done=True)  # fmt: skip
-    envs.close()
+    eps = Episodes(env_id, n, context, g_online, state_mean, state_std, rtg_scale, device, seed)
+    rec = rollout(model, eps, 0, 10**9, 1.0, bf16, record_snapshots=True, until_done=True)
+    eps.close()
     trajectories = []
     for i in range(n):
         steps = [t for t, m in enumerate(rec["step_mask"]) if m[i]]
@@ -353,10 +337,7 @@ def collect_full_trajectories(model, env_id, n, seed, g_online, context, state_m
 
 # ---- Algorithm 1 lines 3-5: trajectories from the replay, reset points in each (active sampling)
 def active_sampling_probs(variance: np.ndarray) -> np.ndarray:
-    """Paper section 3.2: p_h = softmax_h(sigma_h^2), sigma_h^2 = mean over action dims of the variance.
-
-    variance [T, act_dim] -> p [T].
-    """
+    """Section 3.2: p_h = softmax_h(sigma_h^2), sigma_h^2 the mean over action dims of the variance [T, act_dim]."""
     score = variance.mean(axis=1)
     z = np.exp(score - score.max())  # softmax, shifted for stability
     return z / z.sum()
@@ -366,8 +347,8 @@ def active_sampling_probs(variance: np.ndarray) -> np.ndarray:
 def choose_reset_points(model, replay, n_traj, k, rng, mode, device) -> list[tuple[int, int]]:
     """Algorithm 1 lines 3-5: trajectories with p proportional to length, then K reset steps in each.
 
-    Reset steps are drawn i.i.d. from p_h = softmax(sigma_h^2) under the current policy (active
-    sampling), or uniformly. Returns (trajectory index, step) pairs, K consecutive per trajectory.
+    Reset steps are drawn i.i.d. from p_h = softmax(sigma_h^2) under the current policy (active sampling), or
+    uniformly. Returns (trajectory index, step) pairs, K consecutive per trajectory.
     """
     lengths = np.array([tr["length"] for tr in replay], dtype=np.float64)
     picked = rng.choice(len(replay), size=n_traj, replace=True, p=lengths / lengths.sum())
@@ -388,32 +369,31 @@ def choose_reset_points(model, replay, n_traj, k, rng, mode, device) -> list[tup
 def generate_groups(model, envs, points, replay, args, state_mean, state_std, device):
     """Algorithm 1 line 6: G sub-trajectories from each reset point, scored over L_traj + L_eval steps.
 
-    Every member of a group is restored to the same snapshot with the same context window and RTG
-    (the paper's state consistency); with ``inconsistent_states`` each member gets its own point.
-    Returns the sub-trajectory records (one row per environment) and the env steps used.
+    Every member of a group is restored to the same snapshot with the same context window and RTG (the paper's
+    state consistency); with ``inconsistent_states`` each member gets its own point. Returns the records of
+    ``rollout`` (one row per environment of ``envs``) and the env steps used.
     """
     G = args.group_size
     if args.inconsistent_states:
         member_points = points  # already one point per environment
     else:
         member_points = [p for p in points for _ in range(G)]  # [n_groups * G], group-major
-    snaps = [replay[j]["snapshots"][h] for j, h in member_points]
     n = len(member_points)
-    obs = envs.restore(np.arange(n), snaps)
-    window = ContextWindow(n, args.c_online, envs.obs_dim, envs.act_dim, device)
+    eps = Episodes(args.env_id, n, args.c_online, 0.0, state_mean, state_std, args.rtg_scale, device, envs=envs)
+    eps.obs = envs.restore(np.arange(n), [replay[j]["snapshots"][h] for j, h in member_points])
     rows = [{k: v[h] for k, v in replay[j]["windows"].items()} for j, h in member_points]
-    window.set_rows(np.arange(n), {k: np.stack([r[k] for r in rows]) for k in rows[0]})
-    rtg = np.array([replay[j]["rtg"][h] for j, h in member_points], dtype=np.float64)
-    rec = rollout(model, envs, window, obs, rtg, args.l_traj + args.l_eval, args.l_traj, args.gamma,
-                  state_mean, state_std, args.rtg_scale, args.bf16, until_done=args.hindsight_relabel)  # fmt: skip
+    eps.window.set_rows(np.arange(n), {k: np.stack([r[k] for r in rows]) for k in rows[0]})
+    eps.rtg = np.array([replay[j]["rtg"][h] for j, h in member_points], dtype=np.float64)
+    rec = rollout(model, eps, args.l_traj + args.l_eval, args.l_traj, args.gamma, args.bf16,
+                  until_done=args.hindsight_relabel)  # fmt: skip
     return rec, rec["env_steps"]
 
 
 def records_to_entries(rec, device, length: Optional[int] = None) -> dict:
     """Per-step rollout records -> one buffer entry per environment: windows [n, L, c, ...] etc.
 
-    With ``length``, entries are padded to L = length steps (zeros, step mask False): a rollout
-    stops early when every environment has finished, and buffer entries must share one length.
+    With ``length``, entries are padded to L = length steps (zeros, step mask False): a rollout stops early when
+    every environment has finished, and buffer entries must share one length.
     """
 
     def stack(per_step: list) -> torch.Tensor:  # L arrays [n, ...] -> [n, length, ...]
@@ -434,8 +414,8 @@ def records_to_entries(rec, device, length: Optional[int] = None) -> dict:
 def hindsight_relabel(window_rtg: torch.Tensor, final_rtg: np.ndarray, rtg_scale: float) -> torch.Tensor:
     """Ablation (section 3.1): replace every RTG token by the return actually achieved from that step.
 
-    A token is (g_online - rewards received so far) * scale, so the achieved return-to-go at step t
-    is token_t - token_after_the_episode_end. window_rtg [n, L, c, 1] (scaled), final_rtg [n] (raw).
+    A token is (g_online - rewards received so far) * scale, so the achieved return-to-go at step t is token_t -
+    the token after the episode's end. window_rtg [n, L, c, 1] (scaled), final_rtg [n] (raw).
     """
     shift = torch.as_tensor(final_rtg * rtg_scale, dtype=window_rtg.dtype, device=window_rtg.device)
     return window_rtg - shift.view(-1, *([1] * (window_rtg.dim() - 1)))
@@ -473,14 +453,11 @@ def full_trajectory_groups(model, args, iteration, state_mean, state_std, device
     starts = [snap for snap in probe.snapshots() for _ in range(args.group_size)]
     probe.close()
     n = len(starts)
-    envs = BatchEnv(args.env_id, n)
-    obs = envs.restore(np.arange(n), starts)
-    window = ContextWindow(n, args.c_online, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n, float(args.g_online))
-    window.start(np.arange(n), (obs - state_mean) / state_std, rtg * args.rtg_scale)
-    rec = rollout(model, envs, window, obs, rtg, 0, 10**9, 1.0, state_mean, state_std, args.rtg_scale, args.bf16,
-                  until_done=True)  # fmt: skip
-    envs.close()
+    eps = Episodes(args.env_id, n, args.c_online, args.g_online, state_mean, state_std, args.rtg_scale, device)
+    eps.obs = eps.envs.restore(np.arange(n), starts)
+    eps.window.start(np.arange(n), eps.normalize(eps.obs), eps.rtg * args.rtg_scale)
+    rec = rollout(model, eps, 0, 10**9, 1.0, args.bf16, until_done=True)
+    eps.close()
     n_chunks = -(-len(rec["windows"]) // args.l_traj)  # ceil(T / L_traj)
     whole = records_to_entries(rec, device, length=n_chunks * args.l_traj)  # padded to whole chunks
     chunks = {k: v.reshape(v.shape[0] * n_chunks, args.l_traj, *v.shape[2:]) for k, v in whole.items()}
@@ -489,13 +466,11 @@ def full_trajectory_groups(model, args, iteration, state_mean, state_std, device
 
 # ---- Algorithm 1 line 7: group-normalised advantages (Eq. normalization) and the Delta_r filter
 def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (normalization): A = (r - group mean) / group std, per group; and the Delta_r filter.
+    """Eq. (normalization): A = (r - group mean) / group std with the unbiased std (as common GRPO code), per group.
 
-    rewards [n_groups, G] -> (advantages [n_groups, G], keep [n_groups, G] bool). A member is kept
-    when |r - mean| > delta_r (paper appendix: "discard those whose raw rewards are within an
-    additive margin Delta_r of the group-average reward"). The std is the unbiased sample std, as
-    in common GRPO implementations. A group with zero spread gets advantage 0 (no NaN) and, since
-    |r - mean| = 0 <= delta_r, is dropped whole.
+    rewards [n_groups, G] -> (advantages, keep), both [n_groups, G]. A member is kept when |r - mean| > delta_r
+    (appendix: "discard those whose raw rewards are within an additive margin Delta_r of the group-average
+    reward"); a group with zero spread gets A = 0 (no NaN) and, since |r - mean| = 0 <= delta_r, is dropped whole.
     """
     mean = rewards.mean(axis=1, keepdims=True)
     std = rewards.std(axis=1, ddof=1, keepdims=True)
@@ -508,14 +483,13 @@ def group_advantages(rewards: np.ndarray, delta_r: float) -> tuple[np.ndarray, n
 # ---- Algorithm 1 line 8: the sub-trajectory FIFO, each entry with its pi_old
 @torch.no_grad()
 def store_old_log_probs(model, entries: dict) -> float:
-    """log pi_old of the stored sub-trajectories, by the update's own function on the stored inputs.
+    """log pi_old of the stored sub-trajectories [n, L] as entries["old_logp"], by the update's own function.
 
-    The update recomputes ``step_log_probs`` on the stored windows and actions, so pi_old must be that
-    same function of the same inputs, or the ratio is not 1 before any update: the rollout's sample
-    log-prob (pre-tanh) and a float32 action's atanh differ by many nats once |mu| > ~6, which NLL
-    pretraining on actions at +-1 reaches (docs/grpo_dt.md; q_grpo_dt.py stores its pi_old the same way).
-    Sets entries["old_logp"] [n, L], drops entries["rollout_logp"], and returns the largest
-    |rollout log-prob - stored log-prob| over valid steps (logged as diag/rollout_logp_mismatch).
+    The update recomputes ``step_log_probs`` on the stored windows and actions, so pi_old must be that function of
+    those inputs, or the ratio is not 1 before any update: the rollout's pre-tanh sample log-prob and a float32
+    action's atanh differ by many nats once |mu| > ~6, which NLL pretraining on actions at +-1 reaches
+    (docs/grpo_dt.md, detail 11). Drops entries["rollout_logp"]; returns the largest |rollout - stored log-prob|
+    over valid steps (diag/rollout_logp_mismatch).
     """
     entries["old_logp"] = step_log_probs(model, entries)[0]
     rollout_logp = entries.pop("rollout_logp", None)
@@ -559,12 +533,11 @@ def update_sub_buffer(model, sub_buffer, entries, group_rewards, rows_per_member
 
 # ---- Algorithm 1 line 10: policy updates with the sequence-level ratio (Eq. grpo_advantage), KL and kappa
 def step_log_probs(model, entries: dict, return_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """log pi(a_t | context_t) [B, L] for stored sub-trajectories, with the policy's (mu, log_std).
+    """log pi(a_t | context_t) [B, L] for stored sub-trajectories, with the policy's (mu, log_std) [B, L, act_dim].
 
-    A Reinformer's stored windows hold the R_hat values it conditioned on, so by default they are
-    data (detached: the policy gradient trains the action path only). With ``return_grad`` the
-    newest R_hat_t is predicted again by ``model``, in the graph, so the gradient also reaches the
-    return head (equal to the stored value before an update, so the ratio still starts at 1).
+    A Reinformer's stored windows hold the R_hat values it conditioned on: data, by default (the policy gradient
+    trains the action path only). With ``return_grad`` the newest R_hat_t is predicted again in the graph, so the
+    gradient reaches the return head too (equal to the stored value before an update: the ratio still starts at 1).
     """
     B, L = entries["step_mask"].shape
     windows = {k[2:]: v.flatten(0, 1) for k, v in entries.items() if k.startswith("w_")}  # [B*L, c, ...]
@@ -606,11 +579,10 @@ def importance_ratio(logp_new, logp_old, step_mask, kind: str) -> torch.Tensor:
 def clipped_objective(ratio, adv, clip_eps: float, step_mask, dual_clip: Optional[float] = None):
     """PPO's clipped surrogate min(w A, clip(w, 1-eps, 1+eps) A), averaged; and the clip fraction.
 
-    A sequence-level ratio [B] is one term per sub-trajectory. A token-level ratio [B, L] is
-    averaged over each sub-trajectory's valid steps, then over the batch (Eq. originegrpoadv).
-    With ``dual_clip`` c (an argument, not the paper's: dual-clip PPO, Ye et al. 2020) a term with
-    A < 0 is bounded below by c A, so a negative-advantage entry whose ratio grew past c (a stale
-    FIFO entry, typically) adds no gradient instead of one of size w |A|.
+    A sequence-level ratio [B] is one term per sub-trajectory; a token-level one [B, L] is averaged over each
+    sub-trajectory's valid steps, then over the batch (Eq. originegrpoadv). With ``dual_clip`` c (not the paper's:
+    dual-clip PPO, Ye et al. 2020) a term with A < 0 is bounded below by c A, so an entry whose ratio grew past c
+    (a stale FIFO entry, typically) adds no gradient instead of one of size w |A|.
     """
     a = adv if ratio.dim() == 1 else adv[:, None]
     surrogate = torch.minimum(ratio * a, ratio.clamp(1 - clip_eps, 1 + clip_eps) * a)
@@ -629,13 +601,11 @@ def grpo_update_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
                      iteration: Optional[int] = None, where: str = "an update") -> dict:  # fmt: skip
     """Algorithm 1 line 10, one optimizer step on a batch of stored sub-trajectories; returns its statistics.
 
-    loss = -surrogate + beta KL(pi || pi_ref) - kappa H, with the ratio kind args.ratio (Eq. grpo_advantage:
-    "sequence"), PPO clipping at args.clip_eps, H the mean entropy over the sub-trajectory steps and kappa
-    detached; the policy's gradient norm is clipped at args.grad_clip over the policy's own parameters
-    (not kappa). Then the dual step on kappa: log kappa descends kappa (H - rho), so kappa grows while
-    H < rho and shrinks while H > rho (ODT's temperature loss). kappa's gradient is cleared afterwards.
-    With ``iteration`` and a "born" field in the batch, the ratios of entries from earlier iterations
-    (stale FIFO entries) are reported apart from this iteration's.
+    loss = -surrogate + beta KL(pi || pi_ref) - kappa H: the ratio of kind args.ratio (Eq. grpo_advantage:
+    "sequence"), PPO clipping at clip_eps, H the mean entropy over the sub-trajectory steps, kappa detached; the
+    gradient norm is clipped over the policy's own parameters (not kappa). Then the dual step (ODT's temperature
+    loss): log kappa descends kappa (H - rho), so kappa grows while H < rho; its gradient is cleared afterwards.
+    With ``iteration`` and the batch's "born", entries from earlier iterations (stale) are reported apart.
     """
     step_mask = batch["step_mask"]  # [B, L]
     m = step_mask.float()
@@ -735,35 +705,31 @@ def divergence_bounds(stats: dict, target_entropy: float) -> dict:
 # ---- Evaluation: the mean action at g_online
 @torch.no_grad()
 def evaluate(model, env_id, n_episodes, target_return, context, state_mean, state_std, rtg_scale, seed, device, bf16):
-    """n_episodes in parallel with the mean action at target_return; returns (returns, lengths)."""
+    """n_episodes in parallel with the mean action at target_return; returns (returns [n], env steps in all)."""
     model.eval()
-    envs = BatchEnv(env_id, n_episodes)
-    obs = envs.reset(seed)
-    window = ContextWindow(n_episodes, context, envs.obs_dim, envs.act_dim, device)
-    rtg = np.full(n_episodes, float(target_return))
-    window.start(np.arange(n_episodes), (obs - state_mean) / state_std, rtg * rtg_scale)
-    rec = rollout(model, envs, window, obs, rtg, 0, 0, 1.0, state_mean, state_std, rtg_scale, bf16, until_done=True)
-    envs.close()
+    eps = Episodes(env_id, n_episodes, context, target_return, state_mean, state_std, rtg_scale, device, seed)
+    rec = rollout(model, eps, 0, 0, 1.0, bf16, until_done=True)
+    eps.close()
     return rec["return"], rec["env_steps"]
 
 
-def evaluate_policy(model, args, spec, state_mean, state_std, device, where: str) -> dict:
-    """The logged evaluation: ``evaluate`` at (g_online, c_online) from seeds seed + EVAL_SEED_OFFSET, ..."""
+def evaluate_policy(model, args, spec, state_mean, state_std, device, iteration: int) -> dict:
+    """The logged evaluation: ``evaluate`` at (g_online, c_online) from seeds seed + EVAL_SEED_OFFSET, ...; with
+    their flags also the study's protocol (common/evaluation.py) on the same episodes: the mean action at
+    (protocol_context, protocol_rtg) and the sampled policy at (c_online, g_online). No training RNG is used."""
+    t0 = time.time()
     returns, steps = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
                               state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
-    check_finite(where, eval_return=returns)  # nothing non-finite is logged
+    check_finite(f"iteration {iteration}", eval_return=returns)  # nothing non-finite is logged
     score = spec.normalized_score(returns)
-    return {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
-            "eval/return": float(returns.mean()), "eval/length": steps / args.eval_episodes}  # fmt: skip
-
-
-def protocol_metrics(model, args, spec, state_mean, state_std, device, iteration: int) -> dict:
-    """The study's protocol (common/evaluation.py), {} without its flags: the mean action at (protocol_context,
-    protocol_rtg) and the sampled policy at (c_online, g_online), on the native evaluation's episode seeds."""
+    row = {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
+           "eval/return": float(returns.mean()), "eval/length": steps / args.eval_episodes,
+           "time/eval": time.time() - t0}  # fmt: skip
     stochastic = (args.c_online, args.g_online) if args.eval_stochastic else None
-    return protocol_evaluations(model, args.env_id, spec.normalized_score, args.eval_episodes,
-                                args.seed + EVAL_SEED_OFFSET, iteration, state_mean, state_std, args.rtg_scale, device,
-                                args.protocol_context, args.protocol_rtg, stochastic, bf16=args.bf16)  # fmt: skip
+    return {**row, **protocol_evaluations(model, args.env_id, spec.normalized_score, args.eval_episodes,
+                                          args.seed + EVAL_SEED_OFFSET, iteration, state_mean, state_std,
+                                          args.rtg_scale, device, args.protocol_context, args.protocol_rtg,
+                                          stochastic, bf16=args.bf16)}  # fmt: skip
 
 
 def capture_video(model, args, name, state_mean, state_std, device) -> None:
@@ -837,13 +803,12 @@ if __name__ == "__main__":
 
     # the finetuned policy's best score (iteration >= 1) so far, for videos/best.gif
     best_score = max((r["eval/normalized_score"] for r in run.rows() if r["iteration"] > 0), default=-float("inf"))
-    if start_iter == 0:  # the pretrained policy's score, the reference the curve starts from
-        row = evaluate_policy(model, args, spec, state_mean, state_std, device, "iteration 0")
+    if start_iter == 0:  # row 0: the pretrained policy's score, the reference the curve starts from
+        row = evaluate_policy(model, args, spec, state_mean, state_std, device, 0)
         print(
             f"pretrained policy: normalized score {row['eval/normalized_score']:.2f}, return {row['eval/return']:.1f}"
         )
-        run.log({"iteration": 0, "env_steps": 0, **row, **protocol_metrics(model, args, spec, state_mean, state_std,
-                                                                        device, 0)})  # fmt: skip
+        run.log({"iteration": 0, "env_steps": 0, **row})
         if args.capture_video:
             capture_video(model, args, "pretrained", state_mean, state_std, device)
 
@@ -856,10 +821,9 @@ if __name__ == "__main__":
         t0 = time.time()
         model.eval()
         seed = args.seed * ROLLOUT_SEED_STRIDE + iteration * args.n_full
-        new_trajs, steps = collect_full_trajectories(
-            model, args.env_id, args.n_full, seed, args.g_online, args.c_online, state_mean, state_std,
-            args.rtg_scale, device, args.bf16,
-        )  # fmt: skip
+        new_trajs, steps = collect_full_trajectories(model, args.env_id, args.n_full, seed, args.g_online,
+                                                     args.c_online, state_mean, state_std, args.rtg_scale, device,
+                                                     args.bf16)  # fmt: skip
         replay = (replay + new_trajs)[-args.replay_size :]
         env_steps += steps
         times["full_rollouts"] = time.time() - t0
@@ -887,10 +851,7 @@ if __name__ == "__main__":
         check_diverged(f"iteration {iteration}", **divergence_bounds(stats, target_entropy))  # finite garbage
 
         # ALGO LOGIC: evaluation after the iteration's updates (mean action, g_online)
-        t0 = time.time()
-        evaluation = evaluate_policy(model, args, spec, state_mean, state_std, device, f"iteration {iteration}")
-        times["eval"] = time.time() - t0
-        evaluation.update(protocol_metrics(model, args, spec, state_mean, state_std, device, iteration))  # no RNG used
+        evaluation = evaluate_policy(model, args, spec, state_mean, state_std, device, iteration)
 
         # TRY NOT TO MODIFY: logging and checkpoints
         score = evaluation["eval/normalized_score"]
@@ -899,13 +860,12 @@ if __name__ == "__main__":
                "rollout/full_length": float(np.mean([t["length"] for t in new_trajs])),
                **stats, **{f"time/{k}": v for k, v in times.items()}}  # fmt: skip
         run.log(row)
+        shown = ("ratio_mean", "clip_frac", "kl", "entropy", "kappa")  # nan in an iteration without updates
+        train = "  ".join(f"{k} {stats.get(f'train/{k}', float('nan')):.3g}" for k in shown)
+        clock = " ".join(f"{k[5:]} {v:.1f}s" for k, v in row.items() if k.startswith("time/"))
         print(
-            f"iter {iteration}/{args.iterations}  score {score:6.2f}  return {evaluation['eval/return']:8.1f}  "
-            f"env_steps {env_steps}  kept {stats['sub/kept_fraction']:.2f}  "
-            f"ratio {stats.get('train/ratio_mean', float('nan')):.3f}  clip {stats.get('train/clip_frac', 0):.2f}  "
-            f"kl {stats.get('train/kl', 0):.4f}  H {stats.get('train/entropy', float('nan')):.2f}  "
-            f"kappa {stats.get('train/kappa', float('nan')):.3f}  "
-            f"time " + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
+            f"iter {iteration}/{args.iterations}  score {score:6.2f}  return {row['eval/return']:8.1f}  "
+            f"env_steps {env_steps}  kept {stats['sub/kept_fraction']:.2f}  {train}  time {clock}"
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
             run.save(
