@@ -95,8 +95,8 @@ CRITIC_PRESETS = {name: {"critic_lr": row["critic_lr"], "critic_gamma": row["gam
 CRITIC_LAYER_NORM = {"mujoco": False, "adroit": True, "antmaze": True}  # parameter-free, hidden layers (ODT+TD3's)
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seeds
 ROLLOUT_SEED_STRIDE = 1_000_003
-# Bound on |log w| before exp, as grpo_dt.py and ppo_dt.py bound theirs (see grpo_dt.py's LOG_RATIO_BOUND): the
-# one-step log-ratio sums dim(A) terms and exp overflows float32 above 88.7 nats. Inside [-20, 20] nothing changes.
+# Bound on |log w| before exp, as grpo_dt.py and ppo_dt.py bound theirs: the one-step log-ratio sums dim(A) terms
+# and exp overflows float32 above 88.7 nats. Inside [-20, 20] nothing changes.
 LOG_RATIO_BOUND = 20.0
 # Divergence guard (docs/q_grpo_dt.md, "Divergence guard"): a run can diverge without a NaN, and is then as lost.
 # Measured, iteration means of tiny runs: KL <= 3.5e-7, entropy >= 0.19 nats, ratio mean 1.00; at learning rate
@@ -149,8 +149,7 @@ class Args:
     minari_download: bool = False
     """allow downloading the matching Minari dataset for the offline data (needs network)"""
     download: bool = False
-    """fetch D4RL's file for --env-id into D4RL's cache (~/.d4rl/datasets) first, unless it is there (needs network);
-    the pretraining reads it there"""
+    """fetch D4RL's file for --env-id into ~/.d4rl/datasets first, where the pretraining reads it (needs network)"""
     generated_steps: int = 1_000_000
     """size of the generated stand-in for *-random-* names when the checkpoint's data cannot be found"""
     iterations: int = 200

@@ -527,14 +527,14 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
     run_q_grpo(["--pretrained-path", tiny_checkpoint, "--iterations", "1", "--save-every", "1"], tmp_path / "part")
     resumed, _ = run_q_grpo(["--pretrained-path", tiny_checkpoint, "--iterations", "2", "--resume"], tmp_path / "part")
     assert [r["iteration"] for r in resumed] == [0, 1, 2]
-    # Rollouts continue exactly; the weights agree to float rounding only, because MKL's matmul
-    # results depend on memory alignment, which differs between the two processes.
+    # the resumed run is the uninterrupted one, bitwise: every logged value but the clock, and the checkpoint
+    # (weights, the three optimisers, both targets, the three buffers, the RNG states and counters)
     for a, b in zip(full, resumed):
-        assert a["env_steps"] == b["env_steps"]
-        assert a.get("rollout/full_length") == b.get("rollout/full_length")
-        assert a["eval/normalized_score"] == pytest.approx(b["eval/normalized_score"], rel=1e-5)
-        if "critic/q1_loss" in a:
-            assert a["critic/q1_loss"] == pytest.approx(b["critic/q1_loss"], rel=1e-3)
+        assert {k: v for k, v in a.items() if not k.startswith("time/")} == {
+            k: v for k, v in b.items() if not k.startswith("time/")
+        }
+    ck = [torch.load(tmp_path / d / "checkpoint.pt", map_location="cpu", weights_only=False) for d in ("full", "part")]
+    same_values({k: v for k, v in ck[0].items() if k != "args"}, {k: v for k, v in ck[1].items() if k != "args"})
 
 
 def test_the_copied_grpo_table_is_grpo_dts():
