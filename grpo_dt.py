@@ -49,7 +49,6 @@ from common.envs import DatasetError, get_spec
 from common.episodes import Episodes
 from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
 from common.model import (
-    ContextWindow,  # noqa: F401  (read by benchmarks/bench_iteration.py)
     action_variance,
     build_optimizer,
     fill_predicted_return,

@@ -56,6 +56,7 @@ from typing import Optional
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CALLER_ENV = dict(os.environ)
+ODT_TD3_ACTOR_STEPS = 300  # Yan et al.'s actor updates per iteration (odt_td3.py's default)
 """The environment this benchmark was started with: the baseline child and the scripts get it unchanged."""
 
 
@@ -110,6 +111,10 @@ class Args:
     """the gymnasium SyncVectorEnv comparison"""
     other_scripts: bool = True
     """PPO-DT, ODT+TD3 and pretraining, as subprocesses"""
+    odt_td3_actor_steps: int = 30
+    """actor updates of the measured ODT+TD3 iteration (published: 300, with 2 critic updates each); the update phase
+    is linear in them, so it is reported scaled to 300 too (the full 300 cost 6.3 min per tree: the benchmark's
+    10-minute budget)"""
     torch_threads: Optional[int] = None
     """torch intra-op threads (default: torch's, the number of cores)"""
     seed: int = 0
@@ -148,10 +153,12 @@ class Counted:
 
 
 class Recorder:
-    """Replaces grpo_dt.BatchEnv while a phase runs, so the phase's own environments are counted too."""
+    """Replaces BatchEnv in grpo_dt and in the common modules that make its environments (common.episodes, where a
+    tree has it) while a phase runs, so the phase's own environments are counted too."""
 
     def __init__(self, g, real):
-        self.g, self.real, self.made = g, real, []
+        self.real, self.made = real, []
+        self.modules = [m for m in (g, sys.modules.get("common.episodes")) if getattr(m, "BatchEnv", None) is real]
 
     def __call__(self, *a, **k):
         env = Counted(self.real(*a, **k))
@@ -160,11 +167,13 @@ class Recorder:
 
     def __enter__(self):
         self.made = []
-        self.g.BatchEnv = self
+        for m in self.modules:
+            m.BatchEnv = self
         return self
 
     def __exit__(self, *exc):
-        self.g.BatchEnv = self.real
+        for m in self.modules:
+            m.BatchEnv = self.real
 
     def sizes(self):
         return [s for e in self.made for s in e.sizes]
@@ -194,7 +203,7 @@ def prepared(g, model, gargs):
     model.set_dropout(0.0)
     with torch.no_grad():
         model.log_temperature.fill_(np.log(gargs.kappa_init))
-    optimizer = g.build_optimizer(model, gargs.learning_rate, gargs.weight_decay)
+    optimizer = sys.modules["common.model"].build_optimizer(model, gargs.learning_rate, gargs.weight_decay)
     kappa_optimizer = torch.optim.Adam([model.log_temperature], lr=gargs.kappa_lr)
     ref_model = copy.deepcopy(model).requires_grad_(False)
     return model, ref_model, optimizer, kappa_optimizer
@@ -287,7 +296,7 @@ def sync_vector_env_loop(g, model, env_id, n_envs, total_steps, l_traj, g_online
     make_env = __import__("common.envs", fromlist=["make_env"]).make_env
     envs = gym.vector.SyncVectorEnv([lambda: make_env(env_id) for _ in range(n_envs)])
     obs, _ = envs.reset(seed=seed)
-    window = g.ContextWindow(n_envs, context, obs.shape[1], envs.single_action_space.shape[0])
+    window = sys.modules["common.model"].ContextWindow(n_envs, context, obs.shape[1], envs.single_action_space.shape[0])
     rtg = np.full(n_envs, float(g_online))
     window.start(np.arange(n_envs), (obs - mean) / std, rtg * rtg_scale)
     steps, t, t0 = 0, 0, time.perf_counter()
@@ -307,14 +316,14 @@ def grpo_phases(g, model, pre, args, paper_model=None):
     """One GRPO-DT iteration at the preset, phase by phase, with the policy ``model``."""
     gargs = g.resolve(g.Args(env_id=args.env_id))
     gargs.rtg_scale = float(pre["rtg_scale"])
-    spec = g.get_spec(args.env_id)
+    spec = sys.modules["common.envs"].get_spec(args.env_id)
     mean = np.asarray(pre["state_mean"], dtype=np.float32)
     std = np.asarray(pre["state_std"], dtype=np.float32)
     dev = "cpu"
     model, ref_model, optimizer, kappa_optimizer = prepared(g, model, gargs)
     model.eval()
     rng = np.random.default_rng(args.seed)
-    real = g.BatchEnv
+    real = sys.modules["common.state"].BatchEnv  # the tree's, whichever module of it constructs them
     rec = Recorder(g, real)
     out, info = {}, {}
     common = (gargs.g_online, gargs.c_online, mean, std, gargs.rtg_scale, dev)
@@ -453,7 +462,12 @@ def other_scripts(root, args):
         if args.dataset_path:
             res["odt_td3"], _ = run_script(root, "odt_td3.py", ["--env-id", args.env_id, "--dataset-path",
                                                                 args.dataset_path, *small, "--pretrain-updates", "20",
-                                                                "--iterations", "1"], tmp, "odt")  # fmt: skip
+                                                                "--iterations", "1", "--actor-steps",
+                                                                str(args.odt_td3_actor_steps)], tmp, "odt")  # fmt: skip
+            if "time/updates" in res["odt_td3"]:  # linear in the actor steps (each with its critic updates)
+                res["odt_td3"]["time/updates, scaled to 300 actor steps"] = (
+                    res["odt_td3"]["time/updates"] * ODT_TD3_ACTOR_STEPS / args.odt_td3_actor_steps
+                )
             for name, size, n in (("pretrain_small", small, 40), ("pretrain_paper", [], 3)):
                 flags = ["--env-id", args.env_id, "--dataset-path", args.dataset_path, *size, "--num-updates", str(n),
                          "--log-every", str(n), "--eval-every", "1000000", "--no-eval-train-context",
