@@ -47,7 +47,7 @@ from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
 from common.episodes import Episodes
-from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
+from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations, score_metrics
 from common.model import (
     action_variance,
     build_optimizer,
@@ -719,11 +719,8 @@ def evaluate_policy(model, args, spec, state_mean, state_std, device, iteration:
     t0 = time.time()
     returns, steps = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean,
                               state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
-    check_finite(f"iteration {iteration}", eval_return=returns)  # nothing non-finite is logged
-    score = spec.normalized_score(returns)
-    row = {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
-           "eval/return": float(returns.mean()), "eval/length": steps / args.eval_episodes,
-           "time/eval": time.time() - t0}  # fmt: skip
+    row = score_metrics(returns, spec.normalized_score, f"iteration {iteration}", steps / args.eval_episodes)
+    row["time/eval"] = time.time() - t0
     stochastic = (args.c_online, args.g_online) if args.eval_stochastic else None
     return {**row, **protocol_evaluations(model, args.env_id, spec.normalized_score, args.eval_episodes,
                                           args.seed + EVAL_SEED_OFFSET, iteration, state_mean, state_std,

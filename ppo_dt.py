@@ -46,7 +46,7 @@ from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import download_d4rl
 from common.envs import DatasetError, get_spec
 from common.episodes import Episodes
-from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
+from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations, score_metrics
 from common.model import (
     build_optimizer,
     masked_mean,
@@ -560,10 +560,7 @@ def evaluate_policy(model, args, spec, state_mean, state_std, device, where: str
     """The logged evaluation: ``evaluate`` at (g_online, c_online) from seeds seed + EVAL_SEED_OFFSET, ..."""
     returns = evaluate(model, args.env_id, args.eval_episodes, args.g_online, args.c_online, state_mean, state_std,
                        args.rtg_scale, args.seed + EVAL_SEED_OFFSET, device, args.bf16)  # fmt: skip
-    check_finite(where, eval_return=returns)  # nothing non-finite is logged
-    score = spec.normalized_score(returns)
-    return {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
-            "eval/return": float(returns.mean())}  # fmt: skip
+    return score_metrics(returns, spec.normalized_score, where)
 
 
 def protocol_metrics(model, args, spec, state_mean, state_std, device, iteration: int) -> dict:

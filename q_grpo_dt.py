@@ -49,7 +49,7 @@ from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import check_dataset_file, download_d4rl, load_trajectories, returns_to_go
 from common.envs import DatasetError, get_spec, transform_reward
 from common.episodes import Episodes
-from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations
+from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations, score_metrics
 from common.model import (
     FORWARD_CHUNK,
     DecisionTransformer,
@@ -819,10 +819,7 @@ def evaluate_policy(model, args: Args, spec, state_mean, state_std, device, wher
                                args.c_online, state_mean, state_std, args.rtg_scale, device, deterministic=True,
                                bf16=args.bf16)  # fmt: skip
     returns = np.array([e["return"] for e in episodes])
-    check_finite(where, eval_return=returns)  # nothing non-finite is logged
-    score = spec.normalized_score(returns)
-    return {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
-            "eval/return": float(returns.mean())}  # fmt: skip
+    return score_metrics(returns, spec.normalized_score, where)
 
 
 def protocol_metrics(model, args: Args, spec, state_mean, state_std, device, iteration: int) -> dict:

@@ -38,6 +38,20 @@ def evaluate(model, env_id, n_episodes, target_return, context, state_mean, stat
     return returns, lengths
 
 
+def score_metrics(returns: np.ndarray, normalized_score, where: str, length: Optional[float] = None) -> dict:
+    """The logged evaluation of raw episode returns [n]: eval/normalized_score (their mean D4RL score x100, through
+    ``normalized_score``, DatasetSpec.normalized_score), eval/normalized_score_std over the episodes, eval/return
+    and, with ``length`` (the mean episode length), eval/length. A non-finite return stops the run at ``where``
+    (check_finite): nothing non-finite is logged."""
+    check_finite(where, eval_return=returns)
+    score = normalized_score(returns)
+    out = {"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
+           "eval/return": float(returns.mean())}  # fmt: skip
+    if length is not None:
+        out["eval/length"] = float(length)
+    return out
+
+
 # The study's evaluation protocol (docs/pretrain_dt.md, "What the scripts lack for the study's protocol", items 1-3):
 # a second mean-action evaluation at a common context and target, and the score of the sampled policy. Neither
 # consumes a training RNG stream, so a run with them logs the same training values as one without.
