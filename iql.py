@@ -48,7 +48,7 @@ import torch.nn as nn
 import tyro
 
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
-from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, returns_to_go, sample_segments
+from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, sample_segments
 from common.envs import DatasetError, get_spec, transform_reward
 from common.evaluation import check_protocol, evaluate, protocol_evaluations
 from common.model import build_optimizer, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
@@ -58,9 +58,10 @@ from common.replay import (
     collect_iteration,
     flatten_replay,
     hindsight_relabel,
+    prepare_offline,
     push_fifo,
+    replay_row,
     seed_replay,
-    with_next_observations,
 )
 from common.runs import (
     Run,
@@ -410,6 +411,43 @@ class Nets:
     critic_optimizer: torch.optim.Optimizer
 
 
+def build_nets(model, args: Args, obs_dim: int, act_dim: int, pretrained_updates: int, device) -> Nets:
+    """The DT's optimisers, and the IQL critic with its Polyak target and its AdamW."""
+    optimizer = build_optimizer(model, args.learning_rate, args.weight_decay)
+    # ODT keeps one warmup schedule over pretraining and finetuning: continue it where the DT's pretraining ended
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: min((pretrained_updates + step + 1) / args.warmup_steps, 1.0)
+    )
+    temperature_optimizer = torch.optim.Adam([model.log_temperature], lr=args.temperature_lr)
+    critic = IQLCritic(obs_dim, act_dim, args.critic_hidden, args.critic_layer_norm,
+                       args.time_bits if args.time_aware else 0).to(device)  # fmt: skip
+    critic_target = copy.deepcopy(critic).requires_grad_(False)
+    critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=args.critic_weight_decay)
+    return Nets(model, optimizer, scheduler, temperature_optimizer, critic, critic_target, critic_optimizer)
+
+
+def nets_state(nets: Nets) -> dict:
+    """The checkpoint's entries for ``nets`` beside the DT's weights."""
+    return {"optimizer": nets.optimizer.state_dict(), "scheduler": nets.scheduler.state_dict(),
+            "temperature_optimizer": nets.temperature_optimizer.state_dict(), "critic_state": nets.critic.state_dict(),
+            "critic_target_state": nets.critic_target.state_dict(),
+            "critic_optimizer": nets.critic_optimizer.state_dict()}  # fmt: skip
+
+
+def load_nets(nets: Nets, ck: dict, args: Args) -> None:
+    """Restore ``nets`` from a checkpoint, with this run's learning rates, not the saved ones."""
+    nets.model.load_state_dict(ck["model_state"])
+    nets.optimizer.load_state_dict(ck["optimizer"])
+    nets.scheduler.load_state_dict(ck["scheduler"])
+    nets.temperature_optimizer.load_state_dict(ck["temperature_optimizer"])
+    nets.critic.load_state_dict(ck["critic_state"])
+    nets.critic_target.load_state_dict(ck["critic_target_state"])
+    nets.critic_optimizer.load_state_dict(ck["critic_optimizer"])
+    apply_learning_rate(nets.optimizer, args.learning_rate, nets.scheduler)
+    apply_learning_rate(nets.temperature_optimizer, args.temperature_lr)
+    apply_learning_rate(nets.critic_optimizer, args.critic_lr)
+
+
 def update_block(nets: Nets, flat: dict, n_steps: int, actor: bool, args: Args, rng, device, n_updates: int,
                  target_entropy: float) -> tuple[dict, int]:  # fmt: skip
     """``n_steps`` IQL critic steps, each on a new batch and (``actor``: online) followed by one actor step on that
@@ -513,38 +551,17 @@ if __name__ == "__main__":
     write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} ({pretrained_updates} updates ({updates_from}), "
           f"data {pre.get('dataset_source')})")  # fmt: skip
-    optimizer = build_optimizer(model, args.learning_rate, args.weight_decay)  # LAMB; Adam on biases and LayerNorm
-    # ODT keeps one warmup schedule over pretraining and finetuning: continue it where the DT's pretraining ended
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: min((pretrained_updates + step + 1) / args.warmup_steps, 1.0)
-    )
-    temperature_optimizer = torch.optim.Adam([model.log_temperature], lr=args.temperature_lr)
+    nets = build_nets(model, args, spec.obs_dim, spec.act_dim, pretrained_updates, device)
     target_entropy = -float(spec.act_dim)  # ODT: -dim(A)
-    critic = IQLCritic(spec.obs_dim, spec.act_dim, args.critic_hidden, args.critic_layer_norm,
-                       args.time_bits if args.time_aware else 0).to(device)  # fmt: skip
-    critic_target = copy.deepcopy(critic).requires_grad_(False)
-    critic_optimizer = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=args.critic_weight_decay)
     critic_reward = functools.partial(critic_rewards, env_id=args.env_id)  # the flat replay's rewards
-    for t in offline:  # offline RTG tokens come from the data's own rewards
-        with_next_observations(t)
-        t["rtg"] = returns_to_go(t["rewards"], args.rtg_scale)
+    prepare_offline(offline, args.rtg_scale)  # the RTG tokens come from the data's own (raw) rewards
     replay = seed_replay(offline, args.replay_size)
-    nets = Nets(model, optimizer, scheduler, temperature_optimizer, critic, critic_target, critic_optimizer)
     env_steps, n_episodes, n_updates = 0, 0, 0
 
     # TRY NOT TO MODIFY: resume (replay, critic, targets, optimizers, RNG and counters included)
     start_iter, ck = run.start(rng, device)
     if ck is not None:
-        model.load_state_dict(ck["model_state"])
-        optimizer.load_state_dict(ck["optimizer"])
-        scheduler.load_state_dict(ck["scheduler"])
-        temperature_optimizer.load_state_dict(ck["temperature_optimizer"])
-        critic.load_state_dict(ck["critic_state"])
-        critic_target.load_state_dict(ck["critic_target_state"])
-        critic_optimizer.load_state_dict(ck["critic_optimizer"])
-        apply_learning_rate(optimizer, args.learning_rate, scheduler)  # this run's rates, not the saved ones
-        apply_learning_rate(temperature_optimizer, args.temperature_lr)
-        apply_learning_rate(critic_optimizer, args.critic_lr)
+        load_nets(nets, ck, args)
         replay = ck["replay"]
         env_steps, n_episodes, n_updates = ck["env_steps"], ck["n_episodes"], ck["n_updates"]
 
@@ -553,10 +570,7 @@ if __name__ == "__main__":
             iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
             eval_rtg=args.eval_rtg, eval_context=args.eval_context, dataset=args.env_id,
             dataset_source=args.dataset_source, pretrained_from=ckpt_file, env_steps=env_steps,
-            n_episodes=n_episodes, n_updates=n_updates, optimizer=optimizer.state_dict(),
-            scheduler=scheduler.state_dict(), temperature_optimizer=temperature_optimizer.state_dict(),
-            critic_state=critic.state_dict(), critic_target_state=critic_target.state_dict(),
-            critic_optimizer=critic_optimizer.state_dict(), replay=replay,
+            n_episodes=n_episodes, n_updates=n_updates, **nets_state(nets), replay=replay,
         )  # fmt: skip
 
     def run_eval() -> tuple[np.ndarray, np.ndarray]:
@@ -619,11 +633,7 @@ if __name__ == "__main__":
         times["updates"] = time.time() - t0
 
         # TRY NOT TO MODIFY: evaluation, logging and checkpoints
-        row = {"iteration": iteration, "env_steps": env_steps,
-               "rollout/return": float(np.mean([t["rewards"].sum() for t in new_trajs])),
-               "rollout/length": float(np.mean([len(t["rewards"]) for t in new_trajs])),
-               "rollout/trajectories": len(new_trajs), "replay/trajectories": len(replay),
-               "replay/steps": int(flat["lengths"].sum()), **stats}  # fmt: skip
+        row = {"iteration": iteration, "env_steps": env_steps, **replay_row(new_trajs, replay, flat), **stats}
         if iteration % args.eval_every == 0 or iteration == args.iterations:
             t0 = time.time()
             returns, lengths = run_eval()

@@ -17,7 +17,8 @@ Each iteration: roll out trajectories at the online RTG (until at least ``min_en
 on *-random-*, Adroit and AntMaze datasets), relabel their RTG tokens with the returns they achieved
 (hindsight return relabeling, which section 3.1 of the paper argues against for importance-sampling
 methods; these baselines have no importance ratio and keep it), push them into a FIFO replay of trajectories
-seeded with the best offline trajectories, then train on length-proportional samples of it.
+seeded with the best offline trajectories (ODT's trajectory replay, common/replay.py, shared with iql.py), then
+train on length-proportional samples of it.
 
 The paper runs both baselines with Yan et al.'s code and its defaults, so every preset value is the
 one of their published commands (KaiYan289/RL_as_Vitamin_for_Online_Decision_Transformers, readme.md,
@@ -49,7 +50,7 @@ import torch
 import tyro
 
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
-from common.datasets import load_trajectories, returns_to_go, sample_segments, state_mean_std
+from common.datasets import load_trajectories, sample_segments, state_mean_std
 from common.envs import DatasetError, get_spec, transform_reward
 from common.evaluation import check_protocol, protocol_evaluations
 from common.model import (
@@ -66,9 +67,10 @@ from common.replay import (
     collect_trajectories,
     flatten_replay,
     hindsight_relabel,
+    prepare_offline,
     push_fifo,
+    replay_row,
     seed_replay,
-    with_next_observations,
 )
 from common.runs import (
     Run,
@@ -95,9 +97,8 @@ EVAL_SEED_OFFSET = 10_000  # evaluation seeds are disjoint from the rollout seed
 MIN_ENTROPY_PER_DIM = -20.0
 """entropy estimate, nats per action dimension (20x below ODT's target -dim(A)): at log sigma's floor -5 it needs
 every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has saturated"""
-# With --pretrained-path the checkpoint decides the model's shape and RTG scale: these fields are filled from it
-# (and recorded so), and a flag setting one of them to another value is an error naming both values, not ignored:
-# a run that silently used another model than the one asked for would be reported as that one.
+# With --pretrained-path the checkpoint decides these (filled from it, recorded so); a flag setting one to another
+# value is an error naming both: a run that silently used another model would be reported as the one asked for.
 FROM_CHECKPOINT = ("hidden_size", "n_layer", "n_head", "context", "rtg_scale")
 
 
@@ -286,6 +287,11 @@ def validate_args(args: Args) -> None:
         raise UserError(
             "--eval-stochastic scores ODT+TD3's exploration noise; with --exploration-noise 0 there is none"
         )
+    if args.pretrained_path is not None and args.mode != "odt":
+        raise UserError("--pretrained-path is for --mode odt (ODT+TD3 pretrains its critic here, with the DT)")
+    if args.pretrained_path is not None and (spec := get_spec(args.env_id)).domain != "mujoco":
+        raise UserError(f"--pretrained-path: pretrain_dt.py trains on raw rewards, ODT on {spec.family} on "
+                        "transformed ones (reward_transform); pretrain here instead")  # fmt: skip
     if args.pretrained_path is not None:  # the checkpoint decides these: one set otherwise is an error, not ignored
         check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=FROM_CHECKPOINT)
 
@@ -303,12 +309,40 @@ def reward_transform(rewards: np.ndarray, env_id: str) -> np.ndarray:
     """Their per-environment reward transform (``common.envs.transform_reward``) on float32 rewards.
 
     Their main.py applies it to the offline data (``_load_dataset``) and wraps every environment in
-    ``TransformReward`` with it, so everything downstream sees transformed rewards: the rollouts'
-    rewards, the RTG tokens (the target RTG minus rtg_scale * transformed rewards, and the relabeled
-    returns-to-go), and the critic. Here too; only the logged returns and normalised scores use the
-    raw rewards (``raw_rewards``).
+    ``TransformReward``, so the rollouts' rewards, the RTG tokens and the critic see it; only the logged
+    returns and normalised scores use the raw rewards (``raw_rewards``).
     """
     return transform_reward(get_spec(env_id).family, np.asarray(rewards, np.float32))  # float32, as their data
+
+
+def build_model(args: Args, spec, offline: list[dict], device) -> tuple[DecisionTransformer, np.ndarray, np.ndarray]:
+    """The DT (deterministic for ODT+TD3, stochastic for ODT) and its state mean and std, fixed for the run (ODT).
+
+    A fresh DT normalises by the offline data; a pretrain_dt.py checkpoint (--pretrained-path) brings its own
+    statistics, and its shape, RTG scale and context fill args (FROM_CHECKPOINT). One this script cannot finetune
+    is a UserError.
+    """
+    if args.pretrained_path is None:
+        state_mean, state_std = state_mean_std(offline)
+        cfg = DTConfig(state_dim=spec.obs_dim, act_dim=spec.act_dim, hidden_size=args.hidden_size, n_layer=args.n_layer,
+                       n_head=args.n_head, dropout=args.dropout, max_length=args.context,
+                       stochastic=args.mode == "odt", max_ep_len=spec.max_episode_steps,
+                       init_temperature=args.init_temperature, activation=args.activation)  # fmt: skip
+        return DecisionTransformer(cfg).to(device), state_mean, state_std
+    model, pre = load_checkpoint(args.pretrained_path, device)
+    if pre["dataset"] != args.env_id or not model.cfg.stochastic:
+        raise UserError(f"{args.pretrained_path} is not a stochastic DT pretrained on {args.env_id}")
+    if model.cfg.backbone != "dt":  # ODT's hindsight RTG targets are the DT's return tokens
+        raise UserError(f"{args.pretrained_path} holds a {model.cfg.backbone} model; ODT(+TD3) finetunes DTs only")
+    if model.cfg.activation != args.activation:
+        raise UserError(f"{args.pretrained_path} uses {model.cfg.activation}, ODT's GPT-2 uses {args.activation}; "
+                        f"pass --activation {model.cfg.activation} to finetune it anyway")  # fmt: skip
+    args.rtg_scale = float(pre["rtg_scale"])
+    args.context = int(model.cfg.max_length)
+    args.eval_context = min(args.eval_context, args.context)
+    args.hidden_size, args.n_layer, args.n_head = model.cfg.hidden_size, model.cfg.n_layer, model.cfg.n_head
+    model.set_dropout(args.dropout)
+    return model, np.asarray(pre["state_mean"], dtype=np.float32), np.asarray(pre["state_std"], dtype=np.float32)
 
 
 @dataclass
@@ -603,13 +637,6 @@ if __name__ == "__main__":
         # a learning rate may change on resume; the pretraining's follows --learning-rate unless set
         prepare_run_dir(args, may_change=("pretrain_learning_rate",), runtime=("dataset_source", *from_checkpoint))
         spec = get_spec(args.env_id)
-        if args.pretrained_path is not None and args.mode != "odt":
-            raise DatasetError("--pretrained-path is for --mode odt (ODT+TD3 pretrains its critic here, with the DT)")
-        if args.pretrained_path is not None and not os.path.exists(args.pretrained_path):
-            raise DatasetError(f"--pretrained-path {args.pretrained_path} does not exist")
-        if args.pretrained_path is not None and spec.domain != "mujoco":
-            raise DatasetError(f"--pretrained-path: pretrain_dt.py trains on raw rewards, ODT on {spec.family} on "
-                               "transformed ones (reward_transform); pretrain here instead")  # fmt: skip
         offline, args.dataset_source = load_trajectories(  # a generated stand-in: the pretraining's seed
             args.env_id, args.dataset_path, args.minari_download, args.generated_steps,
             args.seed if args.pretrain_seed is None else args.pretrain_seed,
@@ -629,41 +656,18 @@ if __name__ == "__main__":
     rng = np.random.default_rng(first_seed)
     run = Run(args)  # metrics.jsonl, checkpoint.pt and wandb in args.run_dir
 
-    # ALGO LOGIC: the DT (deterministic for ODT+TD3, stochastic for ODT), its fixed state statistics, the critic
-    pre = None
-    if args.pretrained_path is not None:
-        model, pre = load_checkpoint(args.pretrained_path, device)
-        if pre["dataset"] != args.env_id or not model.cfg.stochastic:
-            sys.exit(f"error: {args.pretrained_path} is not a stochastic DT pretrained on {args.env_id}")
-        if model.cfg.backbone != "dt":  # ODT's hindsight RTG targets are the DT's return tokens
-            sys.exit(f"error: {args.pretrained_path} holds a {model.cfg.backbone} model; ODT(+TD3) finetunes DTs only")
-        if model.cfg.activation != args.activation:
-            sys.exit(f"error: {args.pretrained_path} uses {model.cfg.activation}, ODT's GPT-2 uses "
-                     f"{args.activation}; pass --activation {model.cfg.activation} to finetune it anyway")  # fmt: skip
-        state_mean = np.asarray(pre["state_mean"], dtype=np.float32)
-        state_std = np.asarray(pre["state_std"], dtype=np.float32)
-        args.rtg_scale = float(pre["rtg_scale"])
-        args.context = int(model.cfg.max_length)
-        args.eval_context = min(args.eval_context, args.context)
-        args.hidden_size, args.n_layer, args.n_head = model.cfg.hidden_size, model.cfg.n_layer, model.cfg.n_head
-        model.set_dropout(args.dropout)
-    else:
-        state_mean, state_std = state_mean_std(offline)  # fixed for the rest of the run (ODT)
-        cfg = DTConfig(state_dim=spec.obs_dim, act_dim=spec.act_dim, hidden_size=args.hidden_size, n_layer=args.n_layer,
-                       n_head=args.n_head, dropout=args.dropout, max_length=args.context,
-                       stochastic=args.mode == "odt", max_ep_len=spec.max_episode_steps,
-                       init_temperature=args.init_temperature, activation=args.activation)  # fmt: skip
-        model = DecisionTransformer(cfg).to(device)
-    if (problem := check_protocol(args.protocol_context, args.protocol_rtg, args.context)) is not None:
-        sys.exit(f"error: {problem}")
+    # ALGO LOGIC: the DT, its fixed state statistics, and in ODT+TD3 mode the critic side
+    try:
+        model, state_mean, state_std = build_model(args, spec, offline, device)
+        if (problem := check_protocol(args.protocol_context, args.protocol_rtg, args.context)) is not None:
+            raise UserError(problem)
+    except UserError as e:
+        sys.exit(f"error: {e}")
     print("resolved config:", json.dumps(asdict(args)))
     write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     nets = build_nets(model, args, spec.obs_dim, spec.act_dim, device)
     target_entropy = -float(spec.act_dim)  # ODT: -dim(A)
-    for t in offline:  # their _load_dataset: transformed rewards; the RTG tokens come from them
-        with_next_observations(t)
-        t["rewards"] = reward_transform(t["rewards"], args.env_id)
-        t["rtg"] = returns_to_go(t["rewards"], args.rtg_scale)
+    prepare_offline(offline, args.rtg_scale, reward_fn=lambda r: reward_transform(r, args.env_id))  # _load_dataset
     replay = seed_replay(offline, args.replay_size)
     env_steps, n_episodes, n_updates = 0, 0, 0
 
@@ -742,11 +746,7 @@ if __name__ == "__main__":
         times["updates"] = time.time() - t0
 
         # TRY NOT TO MODIFY: evaluation, logging and checkpoints
-        row = {"iteration": iteration, "env_steps": env_steps,
-               "rollout/return": float(np.mean([t["raw_rewards"].sum() for t in new_trajs])),
-               "rollout/length": float(np.mean([len(t["rewards"]) for t in new_trajs])),
-               "rollout/trajectories": len(new_trajs), "replay/trajectories": len(replay),
-               "replay/steps": int(flat["lengths"].sum()), **stats}  # fmt: skip
+        row = {"iteration": iteration, "env_steps": env_steps, **replay_row(new_trajs, replay, flat), **stats}
         if iteration % args.eval_every == 0 or iteration == args.iterations:
             t0 = time.time()
             returns, lengths = run_eval()

@@ -105,6 +105,18 @@ def with_next_observations(trajectory: dict) -> dict:
     return trajectory
 
 
+def prepare_offline(trajectories: list[dict], rtg_scale: float, reward_fn: Optional[Callable] = None) -> list[dict]:
+    """Offline trajectories as the replay and the pretraining use them, in place: ``next_observations``, rewards
+    through ``reward_fn`` where given (ODT+TD3: their _load_dataset transforms the data's rewards), and RTG tokens
+    from those rewards, rtg_scale * the return-to-go. Returns the list."""
+    for t in trajectories:
+        with_next_observations(t)
+        if reward_fn is not None:
+            t["rewards"] = reward_fn(t["rewards"])
+        t["rtg"] = returns_to_go(t["rewards"], rtg_scale)
+    return trajectories
+
+
 def hindsight_relabel(trajectory: dict, rtg_scale: float) -> dict:
     """ODT's hindsight return relabeling: every RTG token becomes rtg_scale * the sum of the rewards that followed.
 
@@ -158,3 +170,12 @@ def flatten_replay(trajectories: list[dict], state_mean, state_std,
         "terminals": cat([t["terminals"] for t in trajectories]).astype(np.float32),
         "timesteps": cat([np.arange(n) for n in lengths]),
     }
+
+
+def replay_row(new: list[dict], replay: list[dict], flat: dict) -> dict:
+    """An iteration's logged rollout and replay figures: the new trajectories' mean raw return and length and their
+    count; the replay's trajectories and steps after the push (``flat``: the flattened replay)."""
+    return {"rollout/return": float(np.mean([t["raw_rewards"].sum() for t in new])),
+            "rollout/length": float(np.mean([len(t["rewards"]) for t in new])),
+            "rollout/trajectories": len(new), "replay/trajectories": len(replay),
+            "replay/steps": int(flat["lengths"].sum())}  # fmt: skip

@@ -363,8 +363,8 @@ def test_q_grpo_dt_keeps_grpo_dts_group_advantage_active_sampling_and_fifo():
 
 def test_the_baselines_use_the_one_replay():
     """ODT+TD3 and IQL call common/replay.py's pieces themselves (no copy left to drift)."""
-    for name in ("collect_iteration", "flatten_replay", "hindsight_relabel", "push_fifo", "seed_replay",
-                 "with_next_observations"):  # fmt: skip
+    for name in ("collect_iteration", "prepare_offline", "hindsight_relabel", "seed_replay", "push_fifo",
+                 "flatten_replay", "replay_row"):  # fmt: skip
         assert getattr(odt_td3, name) is getattr(iql, name) is getattr(replay, name), name
 
 
@@ -378,6 +378,26 @@ def test_hindsight_relabel_and_next_observations_by_hand():
     assert traj["next_observations"].ravel().tolist() == [1.0, 2.0, 2.0]  # obs[t+1], the last step's own at the end
     given = {"observations": traj["observations"], "next_observations": np.full((3, 1), 7.0)}
     assert replay.with_next_observations(given)["next_observations"].ravel().tolist() == [7.0] * 3  # kept
+
+
+def test_prepare_offline_transforms_where_asked_then_builds_the_rtg_tokens_from_those_rewards():
+    def offline():
+        return [{"observations": np.array([[0.0], [1.0]], np.float32), "rewards": np.array([100.0, 300.0], np.float32)}]
+
+    (raw,) = replay.prepare_offline(offline(), 0.5)  # IQL: the data's own rewards
+    assert raw["rewards"].tolist() == [100.0, 300.0] and raw["rtg"].tolist() == [200.0, 150.0]
+    assert raw["next_observations"].ravel().tolist() == [1.0, 1.0]
+    (moved,) = replay.prepare_offline(offline(), 0.5, reward_fn=lambda r: r / 100.0)  # ODT+TD3: transformed first
+    assert moved["rewards"].tolist() == [1.0, 3.0] and moved["rtg"].tolist() == [2.0, 1.5]
+
+
+def test_replay_row_logs_the_new_trajectories_raw_returns_and_the_replay_after_the_push():
+    new = [{"rewards": np.zeros(2), "raw_rewards": np.array([1.0, 2.0])}, {"rewards": np.zeros(4), "raw_rewards":
+           np.array([0.5, 0.5, 0.5, 0.5])}]  # fmt: skip
+    flat = {"lengths": np.array([3, 2, 4])}
+    assert replay.replay_row(new, [None] * 3, flat) == {"rollout/return": 2.5, "rollout/length": 3.0,
+                                                         "rollout/trajectories": 2, "replay/trajectories": 3,
+                                                         "replay/steps": 9}  # fmt: skip
 
 
 def test_seed_replay_keeps_the_best_ascending_by_return_and_the_fifo_drops_the_oldest():
@@ -470,10 +490,10 @@ def test_a_deterministic_dt_explores_with_clipped_gaussian_noise_from_the_rng():
     for a, b in zip(plain, quiet):  # noise 0: the plain action
         np.testing.assert_array_equal(a["actions"], b["actions"])
     noisy, _ = replay.collect_trajectories(model, ENV, 2, 7, 3600.0, 2, mean, std, 1e-3, "cpu",
-                                           exploration_noise=0.5, rng=np.random.default_rng(0))  # fmt: skip
+                                           exploration_noise=3.0, rng=np.random.default_rng(0))  # fmt: skip
     first = np.stack([t["actions"][0] for t in plain])  # the first step's plain action of each environment
     z = np.random.default_rng(0).standard_normal(first.shape)
-    expected = np.clip(first + 0.5 * z, -1.0, 1.0).astype(np.float32)
+    expected = np.clip(first + 3.0 * z, -1.0, 1.0).astype(np.float32)
     np.testing.assert_array_equal(np.stack([t["actions"][0] for t in noisy]), expected)
     assert (expected == 1.0).any() or (expected == -1.0).any()  # the clip was exercised
     assert all(np.abs(t["actions"]).max() <= 1.0 for t in noisy)

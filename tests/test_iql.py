@@ -16,6 +16,7 @@ from helpers import HOPPER, ROOT, metrics_rows, script_env
 import iql
 from common.envs import DATASETS
 from common.model import tanh_gaussian_log_prob
+from common.replay import with_next_observations
 
 # ---- the expectile regression of V (Kostrikov et al. 2021, Eq. 5) --------------------------------------------
 
@@ -271,7 +272,7 @@ def test_replay_seeding_relabeling_and_right_aligned_samples():
         t = {"observations": np.full((n, 1), n, np.float32), "actions": np.zeros((n, 1), np.float32),
              "rewards": np.full(n, ret / n, np.float32), "terminals": np.zeros(n, bool)}  # fmt: skip
         t["terminals"][-1] = True
-        trajs.append(iql.hindsight_relabel(iql.with_next_observations(t), 1.0))
+        trajs.append(iql.hindsight_relabel(with_next_observations(t), 1.0))
     replay = iql.seed_replay(trajs, 2)
     assert [len(t["rewards"]) for t in replay] == [10, 60]  # the best two, ascending by return
     assert [len(t["rewards"]) for t in iql.push_fifo(replay, [trajs[1]], 2)] == [60, 30]

@@ -13,7 +13,7 @@ from helpers import HOPPER, ROOT, metrics_rows, ok, script_env
 import odt_td3
 from common.envs import DATASETS
 from common.model import DecisionTransformer, DTConfig
-from common.replay import ROLLOUT_SEED_STRIDE
+from common.replay import ROLLOUT_SEED_STRIDE, with_next_observations
 
 # ---- the actor loss MSE + alpha * (-Q1) --------------------------------------------------------
 
@@ -98,7 +98,7 @@ def test_critic_step_targets_come_from_the_target_dt_on_the_shifted_window():
                                          stochastic=False)).eval()  # fmt: skip
     traj = {"observations": np.arange(10, dtype=np.float32).reshape(5, 2), "actions": np.zeros((5, 1), np.float32),
             "rewards": np.ones(5, np.float32), "terminals": np.zeros(5, bool)}  # fmt: skip
-    traj = odt_td3.hindsight_relabel(odt_td3.with_next_observations(traj), 0.1)
+    traj = odt_td3.hindsight_relabel(with_next_observations(traj), 0.1)
     flat = odt_td3.flatten_replay([traj], np.zeros(2, np.float32), np.ones(2, np.float32))
     full = {k: torch.as_tensor(v)[None] for k, v in flat.items() if k in ("states", "actions", "rtg", "timesteps")}
     full["rtg"] = full["rtg"][..., None]
@@ -166,7 +166,7 @@ def test_sampled_batches_carry_the_terminal_of_each_trajectory_end():
         t = {"observations": np.full((n, 1), n, np.float32), "actions": np.zeros((n, 1), np.float32),
              "rewards": np.ones(n, np.float32), "terminals": np.zeros(n, bool)}  # fmt: skip
         t["terminals"][-1] = True
-        trajs.append(odt_td3.hindsight_relabel(odt_td3.with_next_observations(t), 1.0))
+        trajs.append(odt_td3.hindsight_relabel(with_next_observations(t), 1.0))
     flat = odt_td3.flatten_replay(trajs, np.zeros(1, np.float32), np.ones(1, np.float32))
     batch = odt_td3.sample_segments(flat, 4, 2000, np.random.default_rng(0), "cpu")
     real = batch["mask"]
@@ -367,7 +367,7 @@ def test_sampling_is_length_proportional_and_right_aligned():
     for n in (10, 30, 60):
         t = {"observations": np.full((n, 1), n, np.float32), "actions": np.zeros((n, 1), np.float32),
              "rewards": np.ones(n, np.float32), "terminals": np.zeros(n, bool)}  # fmt: skip
-        trajs.append(odt_td3.hindsight_relabel(odt_td3.with_next_observations(t), 1.0))
+        trajs.append(odt_td3.hindsight_relabel(with_next_observations(t), 1.0))
     flat = odt_td3.flatten_replay(trajs, np.zeros(1, np.float32), np.ones(1, np.float32))
     batch = odt_td3.sample_segments(flat, 4, 20000, np.random.default_rng(0), "cpu")
     assert batch["mask"][:, -1].all()  # the newest position is always a real step
