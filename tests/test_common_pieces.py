@@ -17,10 +17,11 @@ import odt_td3
 import ppo_dt
 import q_grpo_dt
 from common import replay
+from common.checkpoint import NonFiniteError
 from common.datasets import SegmentBatcher, sample_segments, sample_trajectory_indices
 from common.envs import DATASETS, make_env, transform_reward
 from common.episodes import Episodes
-from common.evaluation import evaluate
+from common.evaluation import evaluate, score_metrics
 from common.model import DecisionTransformer, DTConfig, masked_mean, policy_on_windows, tanh_gaussian_mean_action
 from common.state import BatchEnv
 from common.td3 import TwinCritic, polyak_update, td3_target
@@ -183,6 +184,16 @@ def test_episodes_step_drops_the_rtg_rolls_the_live_windows_and_keeps_passed_env
     eps.close()
     assert envs.reset(0).shape == (2, 11)  # still open
     envs.close()
+
+
+def test_score_metrics_hand_values_and_a_non_finite_return_stops_the_run():
+    returns = np.array([100.0, 300.0])
+    row = score_metrics(returns, lambda r: r / 10, "iteration 3", length=7.5)
+    assert row == {"eval/normalized_score": 20.0, "eval/normalized_score_std": 10.0, "eval/return": 200.0,
+                   "eval/length": 7.5}  # fmt: skip
+    assert "eval/length" not in score_metrics(returns, lambda r: r, "x")
+    with pytest.raises(NonFiniteError, match="iteration 3"):
+        score_metrics(np.array([1.0, np.nan]), lambda r: r, "iteration 3")
 
 
 # ---- the reward transform --------------------------------------------------------------------------------------
