@@ -19,7 +19,8 @@ or ``--pretrain-flags``), then the critic pretrains here on the offline data for
 the DT did (IQL's critic never queries the policy, so this equals Yan et al.'s interleaved
 pretraining). Online, each iteration rolls out at the online RTG, relabels the RTG tokens with the
 achieved returns (their replay does), pushes into a FIFO trajectory replay seeded with the best
-offline trajectories, and runs critic + actor steps on length-proportional samples, as odt_td3.py.
+offline trajectories (ODT's trajectory replay, common/replay.py, as odt_td3.py), and runs critic + actor
+steps on length-proportional samples.
 
 Implementation details, with where each comes from: docs/iql.md.
 
@@ -50,7 +51,7 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, sample_segments
 from common.envs import DatasetError, get_spec, transform_reward
-from common.evaluation import check_protocol, evaluate, protocol_evaluations
+from common.evaluation import check_protocol, evaluate, protocol_evaluations, score_metrics
 from common.model import build_optimizer, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
 from common.presets import IQL
 from common.pretrain_cache import pretrained_checkpoint
@@ -257,7 +258,7 @@ def pretrain_flags_for(args: Args) -> str:
 
 
 # ALGO LOGIC: the pieces of IQL with a DT actor as plain functions, in the algorithm's order: the critic (pretrained
-# here; the DT comes from pretrain_dt.py), online rollouts, the replay, the updates, the evaluation
+# here; the DT comes from pretrain_dt.py), online rollouts and the replay, the updates, the evaluation
 
 
 def binarize_timesteps(timesteps: torch.Tensor, bits: int) -> torch.Tensor:
@@ -573,12 +574,11 @@ if __name__ == "__main__":
             n_episodes=n_episodes, n_updates=n_updates, **nets_state(nets), replay=replay,
         )  # fmt: skip
 
-    def run_eval() -> tuple[np.ndarray, np.ndarray]:
+    def run_eval() -> dict:  # the mean-action score's eval/* row; a non-finite return stops the run
         returns, lengths = evaluate(model, args.env_id, args.eval_episodes, args.eval_rtg, args.eval_context,
                                     state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
                                     device)  # fmt: skip
-        check_finite(f"update {n_updates}", eval_return=returns)
-        return returns, lengths
+        return score_metrics(returns, spec.normalized_score, f"update {n_updates}", lengths.mean())
 
     def protocol(iteration: int) -> dict:  # the study's common protocol, the sampled policy: no training RNG drawn
         return protocol_evaluations(
@@ -589,10 +589,10 @@ if __name__ == "__main__":
 
     # ALGO LOGIC: the pretrained DT's score, then critic pretraining on the offline data (the DT does not move)
     if ck is None:
-        returns, lengths = run_eval()
+        scores = run_eval()
         protocol_row = protocol(0)  # the pretrained DT, which critic pretraining does not move
-        score = spec.normalized_score(returns)
-        print(f"pretrained policy: normalized score {score.mean():.2f}, return {returns.mean():.1f}")
+        print(f"pretrained policy: normalized score {scores['eval/normalized_score']:.2f}, "
+              f"return {scores['eval/return']:.1f}")  # fmt: skip
         t0 = time.time()
         flat = flatten_replay(offline, state_mean, state_std, critic_reward)
         done, pstats = 0, {}
@@ -605,10 +605,7 @@ if __name__ == "__main__":
         check_diverged("critic pretraining", **divergence_bounds(pstats, target_entropy, flat["rewards"],
                                                                  args.gamma))  # before row 0 and save(0)  # fmt: skip
         del flat
-        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
-                 "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
-                 "eval/length": float(lengths.mean()), **pstats, "time/pretrain": time.time() - t0,
-                 **protocol_row})  # fmt: skip
+        run.log({"iteration": 0, "env_steps": 0, **scores, **pstats, "time/pretrain": time.time() - t0, **protocol_row})
         save(0)
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -636,12 +633,9 @@ if __name__ == "__main__":
         row = {"iteration": iteration, "env_steps": env_steps, **replay_row(new_trajs, replay, flat), **stats}
         if iteration % args.eval_every == 0 or iteration == args.iterations:
             t0 = time.time()
-            returns, lengths = run_eval()
+            row.update(run_eval())
             times["eval"] = time.time() - t0
-            score = spec.normalized_score(returns)
-            row.update({"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
-                        "eval/return": float(returns.mean()), "eval/length": float(lengths.mean()),
-                        **protocol(iteration)})  # fmt: skip
+            row.update(protocol(iteration))
         row.update({f"time/{k}": v for k, v in times.items()})
         run.log(row)
         print(

@@ -52,7 +52,7 @@ import tyro
 from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import load_trajectories, sample_segments, state_mean_std
 from common.envs import DatasetError, get_spec, transform_reward
-from common.evaluation import check_protocol, protocol_evaluations
+from common.evaluation import check_protocol, protocol_evaluations, score_metrics
 from common.model import (
     DecisionTransformer,
     DTConfig,
@@ -297,7 +297,7 @@ def validate_args(args: Args) -> None:
 
 
 # ALGO LOGIC: the pieces of ODT / ODT+TD3 as plain functions, in the algorithm's order: pretraining (data, networks),
-# online rollouts, the replay, the updates, the evaluation
+# online rollouts and the replay, the updates, the evaluation
 
 
 def critic_uses_layer_norm(env_id: str) -> bool:
@@ -686,13 +686,12 @@ if __name__ == "__main__":
             n_updates=n_updates, **nets_state(nets), replay=replay,
         )  # fmt: skip
 
-    def run_eval() -> tuple[np.ndarray, np.ndarray]:
+    def run_eval() -> dict:  # the mean-action score's eval/* row; a non-finite weight or return stops the run
         check_finite(f"update {n_updates}", policy=model, critic=nets.critic)
         returns, lengths = evaluate(model, args.env_id, args.eval_episodes, args.eval_rtg, args.eval_context,
                                     state_mean, state_std, args.rtg_scale, args.seed + EVAL_SEED_OFFSET,
                                     device)  # fmt: skip
-        check_finite(f"update {n_updates}", eval_return=returns)
-        return returns, lengths
+        return score_metrics(returns, spec.normalized_score, f"update {n_updates}", lengths.mean())
 
     def protocol(iteration: int) -> dict:  # the study's common protocol, the sampled policy: no training RNG drawn
         return protocol_evaluations(
@@ -715,13 +714,10 @@ if __name__ == "__main__":
             rng.bit_generator.state = np.random.default_rng(args.seed).bit_generator.state
         if args.pretrain_learning_rate != args.learning_rate:
             apply_learning_rate(nets.optimizer, args.learning_rate, nets.scheduler)  # the online rate from here on
-        returns, lengths = run_eval()
-        score = spec.normalized_score(returns)
-        print(f"pretrained policy: normalized score {score.mean():.2f}, return {returns.mean():.1f}")
-        run.log({"iteration": 0, "env_steps": 0, "eval/normalized_score": float(score.mean()),
-                 "eval/normalized_score_std": float(score.std()), "eval/return": float(returns.mean()),
-                 "eval/length": float(lengths.mean()), "time/pretrain": time.time() - t0, **pstats,
-                 **protocol(0)})  # fmt: skip
+        scores = run_eval()
+        print(f"pretrained policy: normalized score {scores['eval/normalized_score']:.2f}, "
+              f"return {scores['eval/return']:.1f}")  # fmt: skip
+        run.log({"iteration": 0, "env_steps": 0, **scores, "time/pretrain": time.time() - t0, **pstats, **protocol(0)})
         save(0)
 
     for iteration in range(start_iter + 1, args.iterations + 1):
@@ -749,12 +745,9 @@ if __name__ == "__main__":
         row = {"iteration": iteration, "env_steps": env_steps, **replay_row(new_trajs, replay, flat), **stats}
         if iteration % args.eval_every == 0 or iteration == args.iterations:
             t0 = time.time()
-            returns, lengths = run_eval()
+            row.update(run_eval())
             times["eval"] = time.time() - t0
-            score = spec.normalized_score(returns)
-            row.update({"eval/normalized_score": float(score.mean()), "eval/normalized_score_std": float(score.std()),
-                        "eval/return": float(returns.mean()), "eval/length": float(lengths.mean()),
-                        **protocol(iteration)})  # fmt: skip
+            row.update(protocol(iteration))
         row.update({f"time/{k}": v for k, v in times.items()})
         run.log(row)
         print(
