@@ -73,7 +73,7 @@ from common.runs import (
     prepare_run_dir,
     write_config,
 )
-from common.td3 import polyak_update
+from common.td3 import critic_mlp, polyak_update
 from common.video import record_episode
 
 PRESETS = IQL  # per-dataset values from Yan et al.'s code and IQL's own (common/presets.py, docs/iql.md)
@@ -281,20 +281,9 @@ class IQLCritic(nn.Module):
     def __init__(self, state_dim: int, act_dim: int, hidden: int = 256, layer_norm: bool = False, time_bits: int = 0):
         super().__init__()
         self.time_bits = time_bits
-
-        def mlp(width):
-            layers = []
-            for _ in range(2):
-                layers.append(nn.Linear(width, hidden))
-                if layer_norm:
-                    layers.append(nn.LayerNorm(hidden, elementwise_affine=False))  # no scale, no shift
-                layers.append(nn.ReLU())
-                width = hidden
-            return nn.Sequential(*layers, nn.Linear(hidden, 1))
-
-        self.q1 = mlp(state_dim + act_dim + time_bits)
-        self.q2 = mlp(state_dim + act_dim + time_bits)
-        self.v = mlp(state_dim + time_bits)
+        self.q1 = critic_mlp(state_dim + act_dim + time_bits, hidden, layer_norm)
+        self.q2 = critic_mlp(state_dim + act_dim + time_bits, hidden, layer_norm)
+        self.v = critic_mlp(state_dim + time_bits, hidden, layer_norm)
 
     def _inputs(self, parts: list, timesteps) -> torch.Tensor:
         if self.time_bits:

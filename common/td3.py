@@ -1,4 +1,5 @@
-"""TD3's pieces the critic-based scripts share (odt_td3.py, q_grpo_dt.py): the twin critic, the target, Polyak.
+"""TD3's pieces the critic-based scripts share (odt_td3.py, q_grpo_dt.py; iql.py its network): the twin critic,
+the target, Polyak.
 
 Fujimoto et al. 2018, "Addressing Function Approximation Error in Actor-Critic Methods", Algorithm 1: the clipped
 double-Q target with target policy smoothing, and the soft target update. Both scripts compute them the same way
@@ -13,25 +14,27 @@ import torch
 import torch.nn as nn
 
 
+def critic_mlp(in_dim: int, hidden: int = 256, layer_norm: bool = False) -> nn.Sequential:
+    """Yan et al.'s critic network: 2 hidden layers of ``hidden`` with ReLU, a parameter-free LayerNorm after each
+    hidden Linear (before the ReLU) where ``layer_norm`` (their critics: every environment but MuJoCo), one output.
+    Also iql.py's Q and V networks."""
+    layers, width = [], in_dim
+    for _ in range(2):
+        layers.append(nn.Linear(width, hidden))
+        if layer_norm:
+            layers.append(nn.LayerNorm(hidden, elementwise_affine=False))  # no scale, no shift
+        layers.append(nn.ReLU())
+        width = hidden
+    return nn.Sequential(*layers, nn.Linear(hidden, 1))
+
+
 class TwinCritic(nn.Module):
-    """TD3's two Q(s, a) MLPs, 2 hidden layers of ``hidden`` with ReLU, and a parameter-free LayerNorm after each
-    hidden Linear (before the ReLU) where ``layer_norm`` (Yan et al.'s ODT+TD3 critic: every environment but MuJoCo).
-    """
+    """TD3's two Q(s, a) networks (``critic_mlp``), Yan et al.'s ODT+TD3 critic."""
 
     def __init__(self, state_dim: int, act_dim: int, hidden: int = 256, layer_norm: bool = False):
         super().__init__()
-
-        def q_net():
-            layers, width = [], state_dim + act_dim
-            for _ in range(2):
-                layers.append(nn.Linear(width, hidden))
-                if layer_norm:
-                    layers.append(nn.LayerNorm(hidden, elementwise_affine=False))  # no scale, no shift
-                layers.append(nn.ReLU())
-                width = hidden
-            return nn.Sequential(*layers, nn.Linear(hidden, 1))
-
-        self.q1, self.q2 = q_net(), q_net()
+        self.q1 = critic_mlp(state_dim + act_dim, hidden, layer_norm)
+        self.q2 = critic_mlp(state_dim + act_dim, hidden, layer_norm)
 
     def forward(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """states [..., state_dim], actions [..., act_dim] -> (Q1, Q2), each [...]."""
