@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch_optimizer
-from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, one_line_error, run_script, saturated_model, script_env
+from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, run_script, saturated_model, script_env
 
 import grpo_dt
 from common.model import DecisionTransformer, DTConfig
@@ -667,16 +667,3 @@ def test_protocol_evaluations_leave_every_rng_and_the_mode_as_they_were():
     assert {k: v for k, v in again.items() if k[:5] != "time/"} == {k: v for k, v in out.items() if k[:5] != "time/"}
     assert other["eval/stochastic_score"] != out["eval/stochastic_score"]  # another iteration, other samples
     assert out["eval/stochastic_entropy"] != other["eval/stochastic_entropy"]
-
-
-@pytest.mark.parametrize(
-    "flags, message",
-    [(["--protocol-context", "2"], "go together"), (["--protocol-context", "6", "--protocol-rtg", "3600"], "K = 5"),
-     (["--protocol-context", "0", "--protocol-rtg", "3600"], "at least 1")],
-)  # fmt: skip
-def test_protocol_flag_mistakes_are_one_line_errors(tiny_checkpoint, tmp_path, flags, message):
-    out = run_script("grpo_dt.py", [*SMALL, "--pretrained-path", tiny_checkpoint, "--run-dir", str(tmp_path / "r"),
-                                    *flags], script_env(tmp_path / "cache"))  # fmt: skip
-    line = one_line_error(out)
-    assert line.startswith("error: ") and message in line
-    assert not os.path.exists(tmp_path / "r" / "metrics.jsonl")

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 import torch_optimizer
-from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, one_line_error, run_script, saturated_model, script_env
+from helpers import HOPPER, ROOT, TINY, metrics_rows, ok, run_script, saturated_model, script_env
 
 import ppo_dt
 from common.model import DecisionTransformer, DTConfig
@@ -557,14 +557,3 @@ def test_one_protocol_evaluation_leaves_every_training_rng_and_the_models_mode_a
     again = protocol_evaluations(model, "hopper-random-v2", get_spec("hopper-random-v2").normalized_score, 2, 10_001,
                                  3, mean, std, 1e-3, "cpu", 1, 3600.0, (2, 7200.0))  # fmt: skip
     assert {k: v for k, v in out.items() if k[:5] != "time/"} == {k: v for k, v in again.items() if k[:5] != "time/"}
-
-
-@pytest.mark.parametrize(
-    "flags, message",
-    [(["--protocol-context", "6", "--protocol-rtg", "3600"], "more than the model's context K = 5"),
-     (["--protocol-context", "2"], "go together")],
-)  # fmt: skip
-def test_protocol_flags_a_model_cannot_take_give_one_line(tiny_checkpoint, tmp_path, flags, message):
-    out = run_script("ppo_dt.py", [*SMALL, "--pretrained-path", tiny_checkpoint, "--run-dir", str(tmp_path / "r"),
-                                   "--iterations", "1", *flags], script_env(tmp_path / "cache"))  # fmt: skip
-    assert message in one_line_error(out) and not (tmp_path / "r" / "metrics.jsonl").exists()

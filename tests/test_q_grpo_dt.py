@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-from helpers import HOPPER, TINY, metrics_rows, ok, one_line_error, run_script, script_env
+from helpers import HOPPER, TINY, metrics_rows, ok, run_script, script_env
 
 import q_grpo_dt
 from common.checkpoint import NonFiniteError
@@ -616,15 +616,3 @@ def test_protocol_evaluations_at_the_native_context_and_target_give_the_native_s
                                  stochastic=(2, 3600.0))  # fmt: skip
     assert again["eval/stochastic_score"] == out["eval/stochastic_score"] != out["eval/protocol_score"]
     assert math.isfinite(out["eval/stochastic_entropy"])
-
-
-@pytest.mark.parametrize(
-    "flags, message",
-    [(["--protocol-context", "2"], "go together"), (["--protocol-context", "6", "--protocol-rtg", "3600"], "K = 5"),
-     (["--protocol-context", "0", "--protocol-rtg", "3600"], "at least 1")],
-)  # fmt: skip
-def test_protocol_flags_user_errors(tiny_checkpoint, tmp_path, flags, message):
-    out = run_script("q_grpo_dt.py", [*SMALL, "--pretrained-path", tiny_checkpoint, "--run-dir", str(tmp_path / "r"),
-                                      *flags], script_env(tmp_path / "cache"))  # fmt: skip
-    line = one_line_error(out)
-    assert line.startswith("error: ") and message in line

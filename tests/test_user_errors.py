@@ -235,3 +235,18 @@ def test_save_checkpoint_removes_its_tmp_file_on_any_failure(tmp_path, monkeypat
     with pytest.raises(SaveError, match="no checkpoint was saved"):
         save_checkpoint(str(tmp_path / "new.pt"), tiny_model(), iteration=1)
     assert os.listdir(tmp_path) == ["ck.pt"]
+
+
+@pytest.mark.parametrize("script", FINETUNING)
+@pytest.mark.parametrize(
+    "flags, message",
+    [(["--protocol-context", "2"], "go together"), (["--protocol-context", "6", "--protocol-rtg", "3600"], "K = 5"),
+     (["--protocol-context", "0", "--protocol-rtg", "3600"], "at least 1")],
+)  # fmt: skip
+def test_protocol_flag_mistakes_are_one_line_errors_before_any_work(script, flags, message, tiny_checkpoint, tmp_path):
+    """The study's protocol flags, wrong for the model given (its context K is 5) or given half: one line, nothing
+    written, in every finetuning script that takes a pretrained DT."""
+    out = run(script, flags, tmp_path / "r", tmp_path / "cache", pretrained=tiny_checkpoint)
+    line = one_line_error(out)
+    assert line.startswith("error: ") and message in line
+    assert not (tmp_path / "r" / "metrics.jsonl").exists()
