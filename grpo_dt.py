@@ -51,6 +51,7 @@ from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluatio
 from common.model import (
     action_variance,
     build_optimizer,
+    entropy_dual_step,
     fill_predicted_return,
     masked_mean,
     policy_on_windows,
@@ -629,11 +630,7 @@ def grpo_update_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
     grad_norm = torch.nn.utils.clip_grad_norm_(policy_params, args.grad_clip)
     check_finite(where, loss=loss, grad_norm=grad_norm)  # before the step: a NaN never reaches the weights
     optimizer.step()
-    kappa_loss = kappa * (entropy - target_entropy).detach()  # dual step on kappa (section 3.2, ODT)
-    kappa_optimizer.zero_grad(set_to_none=True)
-    kappa_loss.backward()
-    kappa_optimizer.step()
-    kappa_optimizer.zero_grad(set_to_none=True)  # no stale gradient on kappa for a later clip or step
+    entropy_dual_step(kappa, kappa_optimizer, entropy, target_entropy)  # dual step on kappa (section 3.2, ODT)
 
     with torch.no_grad():
         seq_log_w = log_importance_ratio(logp, batch["old_logp"], step_mask, "sequence")  # [B]

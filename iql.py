@@ -52,7 +52,7 @@ from common.checkpoint import check_diverged, check_finite, load_checkpoint
 from common.datasets import DEFAULT_GENERATED_STEPS, load_trajectories, sample_segments
 from common.envs import DatasetError, get_spec, transform_reward
 from common.evaluation import check_protocol, evaluate, protocol_evaluations, score_metrics
-from common.model import build_optimizer, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
+from common.model import build_optimizer, entropy_dual_step, masked_mean, tanh_gaussian_entropy, tanh_gaussian_log_prob
 from common.presets import IQL
 from common.pretrain_cache import pretrained_checkpoint
 from common.replay import (
@@ -468,10 +468,7 @@ def update_block(nets: Nets, flat: dict, n_steps: int, actor: bool, args: Args, 
             nets.optimizer.step()
             nets.scheduler.step()
             if args.entropy_reg:  # ODT's dual step: the temperature rises while H < -dim(A), falls while H > it
-                temperature_loss = temperature * (entropy - target_entropy).detach()
-                nets.temperature_optimizer.zero_grad(set_to_none=True)
-                temperature_loss.backward()
-                nets.temperature_optimizer.step()
+                entropy_dual_step(temperature, nets.temperature_optimizer, entropy, target_entropy)
             cstats.update(astats, actor_loss=loss.detach(), grad_norm=grad_norm, temperature=temperature.detach())
             n_updates += 1
         # Yan et al. update the target critic after each actor step; in IQL every critic step has one

@@ -57,6 +57,7 @@ from common.model import (
     DecisionTransformer,
     DTConfig,
     build_optimizer,
+    entropy_dual_step,
     masked_mean,
     tanh_gaussian_entropy,
     tanh_gaussian_log_prob,
@@ -526,11 +527,7 @@ def odt_actor_step(model, optimizer, scheduler, temperature_optimizer, batch: di
     check_finite(where, actor_loss=loss, grad_norm=grad_norm)
     optimizer.step()
     scheduler.step()
-    temperature_loss = temperature * (entropy - target_entropy).detach()
-    temperature_optimizer.zero_grad(set_to_none=True)
-    temperature_loss.backward()
-    temperature_optimizer.step()
-    temperature_optimizer.zero_grad(set_to_none=True)
+    entropy_dual_step(temperature, temperature_optimizer, entropy, target_entropy)
     return {"actor_loss": loss.item(), "nll": -log_likelihood.item(), "entropy": entropy.item(),
             "temperature": temperature.item()}  # fmt: skip
 

@@ -49,6 +49,7 @@ from common.episodes import Episodes
 from common.evaluation import PROTOCOL_FLAGS, check_protocol, protocol_evaluations, score_metrics
 from common.model import (
     build_optimizer,
+    entropy_dual_step,
     masked_mean,
     policy_on_windows,
     tanh_gaussian_entropy,
@@ -486,11 +487,7 @@ def ppo_update_step(model, ref_model, value_net, optimizer, kappa_optimizer, val
     grad_norm = torch.nn.utils.clip_grad_norm_(policy_params, args.grad_clip)
     check_finite(where, loss=loss, grad_norm=grad_norm)  # before the step: a NaN never reaches the weights
     optimizer.step()
-    kappa_loss = kappa * (entropy - target_entropy).detach()  # dual step on kappa (section 3.2, ODT)
-    kappa_optimizer.zero_grad(set_to_none=True)
-    kappa_loss.backward()
-    kappa_optimizer.step()
-    kappa_optimizer.zero_grad(set_to_none=True)  # no stale gradient on kappa for a later clip or step
+    entropy_dual_step(kappa, kappa_optimizer, entropy, target_entropy)  # dual step on kappa (section 3.2, ODT)
 
     # Eq. (ppocriticloss) on the states of the sampled sub-trajectories, targets A + V from line 3
     states = (batch["obs"] - state_mean) / state_std  # [B, L, obs_dim]

@@ -45,6 +45,7 @@ from common.model import (
     DTConfig,
     build_model,
     build_optimizer,
+    entropy_dual_step,
     tanh_gaussian_entropy,
     tanh_gaussian_log_prob,
 )
@@ -240,10 +241,7 @@ def pretrain_step(model, optimizer, scheduler, temperature_optimizer, batch, tar
     check_finite(where, loss=loss, grad_norm=grad_norm)  # before the step: no NaN weights
     optimizer.step()
     scheduler.step()
-    temperature_loss = temperature * (entropy - target_entropy).detach()
-    temperature_optimizer.zero_grad(set_to_none=True)
-    temperature_loss.backward()
-    temperature_optimizer.step()
+    entropy_dual_step(temperature, temperature_optimizer, entropy, target_entropy)
     stats.update(nll=-log_likelihood, entropy=entropy, temperature=temperature, grad_norm=grad_norm)
     return {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in stats.items()}
 

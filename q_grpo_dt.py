@@ -55,6 +55,7 @@ from common.model import (
     DecisionTransformer,
     action_variance,
     build_optimizer,
+    entropy_dual_step,
     policy_on_windows,
     tanh_gaussian_entropy,
     tanh_gaussian_kl,
@@ -766,11 +767,7 @@ def grpo_policy_step(model, ref_model, optimizer, kappa_optimizer, batch: dict, 
     grad_norm = torch.nn.utils.clip_grad_norm_([p for g in optimizer.param_groups for p in g["params"]], grad_clip)
     check_finite(where, loss=loss, grad_norm=grad_norm)
     optimizer.step()
-    kappa_loss = kappa * (entropy - target_entropy).detach()
-    kappa_optimizer.zero_grad(set_to_none=True)
-    kappa_loss.backward()
-    kappa_optimizer.step()
-    kappa_optimizer.zero_grad(set_to_none=True)
+    entropy_dual_step(kappa, kappa_optimizer, entropy, target_entropy)
     return {"ratio_mean": ratio.mean().item(), "clip_frac": clip_frac.item(), "kl": kl.item(),
             "entropy": entropy.item(), "kappa": kappa.item(), "loss": loss.item(),
             "surrogate": surrogate.item()}  # fmt: skip

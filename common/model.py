@@ -400,6 +400,19 @@ def tanh_gaussian_kl(mu_p, log_std_p, mu_q, log_std_q) -> torch.Tensor:
     return kl.sum(-1)
 
 
+def entropy_dual_step(temperature: torch.Tensor, optimizer: torch.optim.Optimizer, entropy: torch.Tensor,
+                      target_entropy: float) -> None:  # fmt: skip
+    """ODT's dual step on the entropy temperature (Zheng et al. 2022; the paper's kappa, section 3.2): one step of
+    ``optimizer`` (over the log temperature) on temperature * (H - target).detach(), so the temperature rises while
+    H < target and falls while H > it. Its gradient is cleared afterwards: no stale value reaches a later clip or
+    step. Every script that trains a stochastic DT takes this step after its policy step."""
+    loss = temperature * (entropy - target_entropy).detach()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    optimizer.zero_grad(set_to_none=True)
+
+
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of x [B, L] over the positions where mask [B, L] (bool or float) is set; 0 for an all-empty mask.
 

@@ -22,7 +22,14 @@ from common.datasets import SegmentBatcher, sample_segments, sample_trajectory_i
 from common.envs import DATASETS, make_env, transform_reward
 from common.episodes import Episodes
 from common.evaluation import evaluate, score_metrics
-from common.model import DecisionTransformer, DTConfig, masked_mean, policy_on_windows, tanh_gaussian_mean_action
+from common.model import (
+    DecisionTransformer,
+    DTConfig,
+    entropy_dual_step,
+    masked_mean,
+    policy_on_windows,
+    tanh_gaussian_mean_action,
+)
 from common.state import BatchEnv
 from common.td3 import TwinCritic, polyak_update, td3_target
 
@@ -194,6 +201,19 @@ def test_score_metrics_hand_values_and_a_non_finite_return_stops_the_run():
     assert "eval/length" not in score_metrics(returns, lambda r: r, "x")
     with pytest.raises(NonFiniteError, match="iteration 3"):
         score_metrics(np.array([1.0, np.nan]), lambda r: r, "iteration 3")
+
+
+@pytest.mark.parametrize("entropy, rises", [(-4.0, True), (-2.0, False)])
+def test_entropy_dual_step_raises_the_temperature_below_the_target_and_clears_its_gradient(entropy, rises):
+    """target -3: H = -4 (too little entropy) raises the temperature, H = -2 lowers it; one SGD step of lr 0.1 on
+    log t moves it by exactly -0.1 * t * (H - target), and no gradient is left behind."""
+    log_t = torch.zeros((), requires_grad=True)
+    opt = torch.optim.SGD([log_t], lr=0.1)
+    h = torch.tensor(entropy, requires_grad=True)  # the policy's entropy: only the temperature's graph is stepped
+    entropy_dual_step(log_t.exp(), opt, h, -3.0)
+    assert float(log_t.detach()) == pytest.approx(-0.1 * 1.0 * (entropy + 3.0))
+    assert (float(log_t.detach()) > 0) == rises
+    assert log_t.grad is None and h.grad is None
 
 
 # ---- the reward transform --------------------------------------------------------------------------------------
