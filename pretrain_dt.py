@@ -33,6 +33,11 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
+# Set before torch loads libgomp: its idle threads then sleep instead of spinning on the cores that another run, or
+# the environments' physics threads, need (measured in docs/grpo_dt.md "Speed": two runs at once on 2 cores ran
+# about 10x slower with libgomp's default spin). It changes no result; a value already in the environment is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import numpy as np
 import torch
 import tyro
