@@ -42,6 +42,7 @@ import os
 import random
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
@@ -84,6 +85,7 @@ from common.runs import (
     apply_learning_rate,
     check_args,
     check_checkpoint_file,
+    flag,
     prepare_run_dir,
     write_config,
 )
@@ -106,6 +108,14 @@ every pre-tanh mean beyond |u| ~ 9, where float32's tanh is +-1: the policy has 
 # With --pretrained-path the checkpoint decides these (filled from it, recorded so); a flag setting one to another
 # value is an error naming both: a run that silently used another model would be reported as the one asked for.
 FROM_CHECKPOINT = ("hidden_size", "n_layer", "n_head", "context", "rtg_scale")
+# What shapes the pretraining (the data, the networks, every update of it, its seed): a run started --pretraining-from
+# another run's checkpoint must have these as that run had them, or it would not be the run it reports. The online
+# phase's own values (--learning-rate, --alpha, --batch-size, the rollouts, the evaluation, --seed) may differ.
+PRETRAINING_FLAGS = ("mode", "env_id", "dataset_path", "generated_steps", "hidden_size", "n_layer", "n_head", "context",
+                     "rtg_scale", "dropout", "activation", "init_temperature", "temperature_lr", "pretrain_updates",
+                     "pretrain_learning_rate", "pretrain_batch_size", "pretrain_seed", "pretrain_alpha",
+                     "actor_update_interval", "warmup_steps", "grad_clip", "weight_decay", "policy_noise", "noise_clip",
+                     "tau", "gamma", "critic_lr", "critic_weight_decay", "critic_hidden")  # fmt: skip
 
 
 @dataclass
@@ -149,8 +159,14 @@ class Args:
     """size of the generated stand-in for *-random-* names when no D4RL data is found"""
     pretrained_path: Optional[str] = None
     """odt mode only: a checkpoint of pretrain_dt.py to finetune (without one, pretraining runs here)"""
+    pretraining_from: Optional[str] = None
+    """the checkpoint of an odt_td3.py run made with --pretrain-seed and saved after its pretraining (e.g. one with
+    --iterations 0): start from its DT, critic, targets and optimizers instead of pretraining again. Its pretraining
+    flags must be this run's (PRETRAINING_FLAGS; an error names any that differ): the run is then bitwise the one
+    that pretrains itself, so runs of several --seed pretrain once"""
     iterations: int = 500
-    """online iterations (ODT's outer loop; paper: more than Yan et al. report, unspecified; an argument)"""
+    """online iterations (ODT's outer loop; paper: more than Yan et al. report, unspecified; an argument); 0:
+    pretrain, evaluate, save and stop"""
     pretrain_updates: Optional[int] = None
     """actor updates of offline pretraining (preset: ODT's, e.g. 5000 on hopper)"""
     pretrain_learning_rate: Optional[float] = None
@@ -239,6 +255,8 @@ class Args:
     """if toggled, writes one evaluation episode of the final policy as a GIF to run_dir/videos/final.gif"""
     log_every: int = 100
     """print a progress line every this many pretraining updates"""
+    pretrain_save_every: int = 1000
+    """write a resumable checkpoint every this many pretraining updates (a killed pretraining continues there)"""
 
     # filled at runtime
     dataset_source: str = ""
@@ -276,11 +294,12 @@ def validate_args(args: Args) -> None:
     """Reject nonsense values once presets are resolved, before any work: one line each (UserError)."""
     check_args(
         args,
-        positive=("iterations", "save_every", "generated_steps", "actor_steps", "batch_size", "context",
+        positive=("save_every", "generated_steps", "actor_steps", "batch_size", "context",
                   "eval_context", "rtg_scale", "replay_size", "rollout_envs", "learning_rate", "warmup_steps",
                   "grad_clip", "hidden_size", "n_layer", "n_head", "init_temperature", "temperature_lr", "critic_lr",
-                  "critic_hidden", "eval_every", "eval_episodes", "log_every", "actor_update_interval"),
-        non_negative=("pretrain_updates", "min_env_steps", "weight_decay", "alpha", "pretrain_alpha",
+                  "critic_hidden", "eval_every", "eval_episodes", "log_every", "pretrain_save_every",
+                  "actor_update_interval"),
+        non_negative=("iterations", "pretrain_updates", "min_env_steps", "weight_decay", "alpha", "pretrain_alpha",
                       "exploration_noise", "policy_noise", "noise_clip", "critic_weight_decay"),
         unit_half_open=("gamma", "tau"),
         multiple_of=(("hidden_size", "n_head"),),
@@ -295,11 +314,40 @@ def validate_args(args: Args) -> None:
         )
     if args.pretrained_path is not None and args.mode != "odt":
         raise UserError("--pretrained-path is for --mode odt (ODT+TD3 pretrains its critic here, with the DT)")
+    if args.pretraining_from is not None:
+        check_pretraining_source(args)
     if args.pretrained_path is not None and (spec := get_spec(args.env_id)).domain != "mujoco":
         raise UserError(f"--pretrained-path: pretrain_dt.py trains on raw rewards, ODT on {spec.family} on "
                         "transformed ones (reward_transform); pretrain here instead")  # fmt: skip
     if args.pretrained_path is not None:  # the checkpoint decides these: one set otherwise is an error, not ignored
         check_checkpoint_file(args.pretrained_path, args=args, from_checkpoint=FROM_CHECKPOINT)
+
+
+def check_pretraining_source(args: Args) -> dict:
+    """UserError unless --pretraining-from is the checkpoint of a finished odt_td3.py pretraining made with
+    --pretrain-seed and with this run's PRETRAINING_FLAGS; returns that checkpoint."""
+    path = args.pretraining_from
+    if args.pretrained_path is not None:
+        raise UserError("--pretrained-path and --pretraining-from both give the run its pretrained DT: pass one")
+    ck = check_checkpoint_file(path, what="--pretraining-from")
+    saved = ck.get("args")
+    if not isinstance(saved, dict) or "pretrain_alpha" not in saved or ck.get("iteration") != 0:
+        raise UserError(f"--pretraining-from {path} is not an odt_td3.py checkpoint saved after its pretraining "
+                        "(iteration 0; a run with --iterations 0 saves one)")  # fmt: skip
+    if "pretrain_done" in ck:
+        raise UserError(f"--pretraining-from {path}: its pretraining stopped at update {ck['pretrain_done']} of "
+                        f"{saved['pretrain_updates']}; --resume that run to finish it first")  # fmt: skip
+    if saved["pretrain_seed"] is None:
+        raise UserError(f"--pretraining-from {path} was pretrained without --pretrain-seed: its random stream runs on "
+                        "into its own online phase, so no other run can continue from its pretraining")  # fmt: skip
+    mine = json.loads(json.dumps(asdict(args)))  # as the checkpoint's args hold them (a tuple is a list)
+    differ = [name for name in PRETRAINING_FLAGS if saved.get(name) != mine.get(name)]
+    if differ:
+        raise UserError(
+            f"--pretraining-from {path} was pretrained with other flags than this run's: "
+            + ", ".join(f"{flag(k)} {saved.get(k)!r} there, {mine.get(k)!r} here" for k in differ)
+        )
+    return ck
 
 
 # ALGO LOGIC: the pieces of ODT / ODT+TD3 as plain functions, in the algorithm's order: pretraining (data, networks),
@@ -594,18 +642,22 @@ def update_block(nets: Nets, flat: dict, n_actor: int, alpha: float, batch_size:
     return td3_update_block(nets, flat, n_actor, alpha, batch_size, args, rng, device, n_updates)
 
 
-def pretrain(nets: Nets, offline: list[dict], state_mean, state_std, args: Args, rng, device,
-             target_entropy: float) -> tuple[int, dict]:  # fmt: skip
+def pretrain(nets: Nets, offline: list[dict], state_mean, state_std, args: Args, rng, device, target_entropy: float,
+             done: int = 0, checkpoint: Optional[Callable[[int], None]] = None) -> tuple[int, dict]:  # fmt: skip
     """Offline pretraining (their main.py pretrain, ``update_critic=True``: ODT+TD3's critic trains too): blocks of
-    ``log_every`` actor updates on the offline data, pretrain_alpha as the RL weight. Returns (the actor updates, the
-    last block's statistics as pretrain/*)."""
-    t0, flat, done, pstats = time.time(), flatten_replay(offline, state_mean, state_std), 0, {}
+    ``log_every`` actor updates on the offline data, pretrain_alpha as the RL weight, from ``done`` updates on (a
+    resume). ``checkpoint(done)`` runs at each multiple of pretrain_save_every before the end. Returns (the actor
+    updates, the last block's statistics as pretrain/*)."""
+    t0, flat, pstats = time.time(), flatten_replay(offline, state_mean, state_std), {}
     while done < args.pretrain_updates:
         chunk = min(args.log_every, args.pretrain_updates - done)
         pstats, done = update_block(nets, flat, chunk, args.pretrain_alpha, args.pretrain_batch_size, args, rng,
                                     device, done, target_entropy)  # fmt: skip
         print(f"pretrain {done}/{args.pretrain_updates}  " + "  ".join(
             f"{k[6:]} {v:.4f}" for k, v in pstats.items()) + f"  ({time.time() - t0:.0f}s)")  # fmt: skip
+        passed_a_multiple = done // args.pretrain_save_every > (done - chunk) // args.pretrain_save_every
+        if checkpoint is not None and passed_a_multiple and done < args.pretrain_updates:
+            checkpoint(done)
     return done, {f"pretrain/{k[6:]}": v for k, v in pstats.items()}
 
 
@@ -671,21 +723,23 @@ if __name__ == "__main__":
     target_entropy = -float(spec.act_dim)  # ODT: -dim(A)
     prepare_offline(offline, args.rtg_scale, reward_fn=lambda r: reward_transform(r, args.env_id))  # _load_dataset
     replay = seed_replay(offline, args.replay_size)
-    env_steps, n_episodes, n_updates = 0, 0, 0
+    env_steps, n_episodes, n_updates, pstats = 0, 0, 0, {}
 
-    # TRY NOT TO MODIFY: resume (replay, critic, targets, optimizers, RNG and counters included)
+    # TRY NOT TO MODIFY: resume (replay, critic, targets, optimizers, RNG and counters included; a checkpoint with
+    # pretrain_done was saved inside the pretraining, which then continues)
     start_iter, ck = run.start(rng, device)
     if ck is not None:
         load_nets(nets, ck, args)
         replay = ck["replay"]
         env_steps, n_episodes, n_updates = ck["env_steps"], ck["n_episodes"], ck["n_updates"]
+        pstats = ck.get("pretrain_stats", {})  # (checkpoints before it was saved: none)
 
-    def save(iteration: int) -> None:  # after pretraining (iteration 0), then on the loop's schedule
+    def save(iteration: int, updates: int, **more) -> None:  # in and after pretraining (iteration 0), then the loop's
         run.save(
             iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
             eval_rtg=args.eval_rtg, eval_context=args.eval_context, dataset=args.env_id,
             dataset_source=args.dataset_source, mode=args.mode, env_steps=env_steps, n_episodes=n_episodes,
-            n_updates=n_updates, **nets_state(nets), replay=replay,
+            n_updates=updates, **nets_state(nets), replay=replay, pretrain_stats=pstats, **more,
         )  # fmt: skip
 
     def run_eval() -> dict:  # the mean-action score's eval/* row; a non-finite weight or return stops the run
@@ -704,11 +758,28 @@ if __name__ == "__main__":
             reward_fn=lambda r: reward_transform(r, args.env_id),  # the RTG tokens drop by transformed rewards
         )  # fmt: skip
 
-    # ALGO LOGIC: offline pretraining (ODT+TD3: the critic too), unless resuming or given a pretrain_dt.py checkpoint
-    if ck is None:
-        t0, pstats = time.time(), {}
-        if args.pretrained_path is None:
-            n_updates, pstats = pretrain(nets, offline, state_mean, state_std, args, rng, device, target_entropy)
+    # ALGO LOGIC: offline pretraining (ODT+TD3: the critic too), unless resumed past it, given a pretrain_dt.py
+    # checkpoint, or given another run's pretraining (--pretraining-from: its nets, as this run's pretraining would
+    # have left them; the replay is this run's seeded one either way, the pretraining does not touch it)
+    if ck is None or "pretrain_done" in ck:
+        t0 = time.time()
+        if args.pretraining_from is not None:
+            source = torch.load(args.pretraining_from, map_location=device, weights_only=False)
+            load_nets(nets, source, args)
+            n_updates, pstats = source["n_updates"], source["pretrain_stats"]
+        elif args.pretrained_path is None:
+            n_updates, pstats = pretrain(
+                nets,
+                offline,
+                state_mean,
+                state_std,
+                args,
+                rng,
+                device,
+                target_entropy,
+                n_updates,
+                checkpoint=lambda done: save(0, done, pretrain_done=done),
+            )
         if args.pretrain_seed is not None:  # the online phase draws from --seed (rng in place: run saves its state)
             random.seed(args.seed)
             np.random.seed(args.seed)
@@ -720,7 +791,7 @@ if __name__ == "__main__":
         print(f"pretrained policy: normalized score {scores['eval/normalized_score']:.2f}, "
               f"return {scores['eval/return']:.1f}")  # fmt: skip
         run.log({"iteration": 0, "env_steps": 0, **scores, "time/pretrain": time.time() - t0, **pstats, **protocol(0)})
-        save(0)
+        save(0, n_updates)
 
     for iteration in range(start_iter + 1, args.iterations + 1):
         times = {}
@@ -761,7 +832,7 @@ if __name__ == "__main__":
             + " ".join(f"{k} {v:.1f}s" for k, v in times.items())
         )
         if iteration % args.save_every == 0 or iteration == args.iterations:
-            save(iteration)
+            save(iteration, n_updates)
     print(f"checkpoint: {run.checkpoint}")
     if args.capture_video:  # the first evaluation episode, rendered offscreen (common/video.py)
         video = record_episode(model, args.env_id, os.path.join(args.run_dir, "videos", "final.gif"), args.eval_rtg,

@@ -57,7 +57,7 @@ NONSENSE = [
     ("q_grpo_dt", ["--critic-batch", "0"], "--critic-batch must be positive"),
     ("q_grpo_dt", ["--clip-eps", "0"], "--clip-eps must be in (0, 1)"),
     ("q_grpo_dt", ["--critic-gamma", "1.5"], "--critic-gamma must be in (0, 1]"),
-    ("odt_td3", ["--iterations", "0"], "--iterations must be positive"),
+    ("odt_td3", ["--iterations", "-1"], "--iterations must be >= 0"),  # 0: a pretraining alone (--pretraining-from)
     ("odt_td3", ["--batch-size", "0"], "--batch-size must be positive"),  # one line: the pretraining's follows it
     ("odt_td3", ["--pretrain-batch-size", "0"], "--pretrain-batch-size must be positive"),
     ("odt_td3", ["--learning-rate", "0"], "--learning-rate must be positive"),

@@ -2,6 +2,10 @@
 
 import copy
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import helpers
 import numpy as np
@@ -557,3 +561,80 @@ def test_pretrain_seed_gives_every_finetuning_seed_one_bitwise_pretraining(tmp_p
         script_env(cache),
     )
     assert "--pretrain-seed" in helpers.one_line_error(refused)
+
+
+def without_run_specific(ck: dict) -> dict:
+    """A checkpoint without what names its own run (its folder, the flags that found its start)."""
+    for key in ("run_dir", "resume", "pretraining_from"):
+        ck["args"].pop(key)
+    return ck
+
+
+def test_a_run_from_a_shared_pretraining_is_bitwise_the_run_that_pretrains_itself(tmp_path, cache):
+    recipe = ["--pretrain-learning-rate", "2e-3", "--pretrain-batch-size", "4", "--pretrain-seed", "5"]
+    own, _ = run_script([*recipe, "--iterations", "2", "--seed", "2"], tmp_path / "own", cache)
+    shared, stdout = run_script([*recipe, "--iterations", "0", "--seed", "5"], tmp_path / "shared", cache)
+    assert [r["iteration"] for r in shared] == [0] and "iter 1" not in stdout  # pretrain, evaluate, save, stop
+    source = str(tmp_path / "shared" / "checkpoint.pt")
+    started, stdout = run_script([*recipe, "--iterations", "2", "--seed", "2", "--pretraining-from", source],
+                                 tmp_path / "from", cache)  # fmt: skip
+    assert "pretrain 2/4" not in stdout  # no pretraining here
+    assert [r["iteration"] for r in started] == [0, 1, 2]
+    for a, b in zip(own, started):  # every logged number but the timings, the pretrain/* row included
+        assert {k: v for k, v in a.items() if not k.startswith("time/")} == {
+            k: v for k, v in b.items() if not k.startswith("time/")
+        }
+    assert "pretrain/critic_loss" in started[0] and "train/critic_loss" in started[2]
+    helpers.assert_same(
+        without_run_specific(torch.load(tmp_path / "own" / "checkpoint.pt", weights_only=False)),
+        without_run_specific(torch.load(tmp_path / "from" / "checkpoint.pt", weights_only=False)),
+    )
+
+    def refusal(*extra):
+        out = helpers.run_script("odt_td3.py", [*TINY, "--run-dir", str(tmp_path / "refused"), *extra],
+                                 script_env(cache))  # fmt: skip
+        assert not (tmp_path / "refused").exists()  # refused before anything is written
+        return helpers.one_line_error(out)
+
+    other = refusal("--pretrain-learning-rate", "1e-3", "--pretrain-batch-size", "4", "--pretrain-seed", "5",
+                    "--pretraining-from", source)  # fmt: skip
+    assert "--pretrain-learning-rate 0.002 there, 0.001 here" in other
+    assert "--pretrain-seed" in refusal(*recipe[:4], "--pretraining-from", source)  # this run sets none
+    assert "after its pretraining" in refusal(*recipe, "--pretraining-from", str(tmp_path / "own" / "checkpoint.pt"))
+    ok(helpers.run_script("odt_td3.py", [*TINY, "--iterations", "0", "--seed", "5", "--run-dir",
+                                         str(tmp_path / "unseeded")], script_env(cache)))  # fmt: skip
+    unseeded = str(tmp_path / "unseeded" / "checkpoint.pt")
+    assert "without --pretrain-seed" in refusal("--seed", "5", "--pretraining-from", unseeded)
+
+
+def test_a_pretraining_killed_in_the_middle_resumes_there_bitwise(tmp_path, cache):
+    # 200 pretraining updates with a checkpoint every 10: the kill lands inside the pretraining
+    flags = ["--pretrain-updates", "200", "--pretrain-save-every", "10", "--iterations", "1"]
+    full, _ = run_script(flags, tmp_path / "full", cache)
+    part = tmp_path / "part"
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "odt_td3.py"), *TINY, *flags, "--run-dir", str(part)],
+                            cwd=ROOT, env=script_env(cache), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline and not (part / "checkpoint.pt").exists():
+        time.sleep(0.01)
+    proc.kill()
+    assert proc.wait() == -signal.SIGKILL
+    inside = torch.load(part / "checkpoint.pt", weights_only=False)
+    assert inside["iteration"] == 0 and 10 <= inside["pretrain_done"] < 200 and inside["pretrain_done"] % 10 == 0
+    assert not (part / "metrics.jsonl").exists() or metrics_rows(part) == []  # no row before the pretraining ends
+    refused = helpers.run_script("odt_td3.py", [*TINY, *flags, "--run-dir", str(tmp_path / "r"), "--pretrain-seed",
+                                                "1", "--pretraining-from", str(part / "checkpoint.pt")],
+                                 script_env(cache))  # fmt: skip
+    assert "--resume that run" in helpers.one_line_error(refused)
+    resumed, stdout = run_script([*flags, "--resume"], part, cache)
+    assert f"pretrain {inside['pretrain_done'] + 2}/200" in stdout and "pretrain 2/200" not in stdout
+    assert [r["iteration"] for r in resumed] == [0, 1]
+    for a, b in zip(full, resumed):
+        assert {k: v for k, v in a.items() if not k.startswith("time/")} == {
+            k: v for k, v in b.items() if not k.startswith("time/")
+        }
+    helpers.assert_same(
+        without_run_specific(torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)),
+        without_run_specific(torch.load(part / "checkpoint.pt", weights_only=False)),
+    )
