@@ -263,7 +263,7 @@ def build_plan(
             data_flags,
             m.flags,
             ["--env-id", dataset, "--seed", str(seed), "--run-dir", run_dir],
-            ["--pretrained-path", os.path.join(runs[after].run_dir, "checkpoint.pt")] if after else [],
+            [m.start_flag, os.path.join(runs[after].run_dir, "checkpoint.pt")] if after else [],
         )
         identity = list(argv)
         passthrough = ["--track"] if track else []
@@ -287,7 +287,8 @@ def build_plan(
         for dataset in ds:
             for method in ms:
                 # a scale with one shared pretraining runs the DT itself once, at its pretraining seed
-                shared = pretrain_seed is not None and METHODS[method].script == "pretrain_dt.py"
+                shared = pretrain_seed is not None and (METHODS[method].script == "pretrain_dt.py" or
+                                                        METHODS[method].shared)  # fmt: skip
                 for seed in [pretrain_seed] if shared else range(sc.first_seed, sc.first_seed + n_seeds):
                     add(method, dataset, seed)
     # counted by the exact reason: "grpo_dt.py has no ..." is also a substring of "q_grpo_dt.py has no ..."

@@ -43,7 +43,12 @@ class Method:
     label: str = ""
     """name in tables and legends (the paper's)"""
     pretrained: Optional[str] = None
-    """the method whose checkpoint this one finetunes (--pretrained-path), run first"""
+    """the method whose checkpoint this one finetunes (given with start_flag), run first"""
+    start_flag: str = "--pretrained-path"
+    """the flag that gives this method its ``pretrained`` run's checkpoint"""
+    shared: bool = False
+    """a pretraining that finetuning runs start from: at a scale with a pretraining seed it runs once, at that seed
+    (pretrain_dt.py's runs always are)"""
 
 
 # Sweeps of Fig. additional (c), (d) on hopper-medium-v2, whose preset is L_traj 15, L_eval 400
@@ -390,12 +395,28 @@ BASELINE_ITERATIONS = "20"  # ODT, ODT+TD3, IQL: 300 updates of 256 at context 2
 
 METHODS.update(
     {
+        # ODT+TD3's own pretraining (its DT is deterministic and its critic trains in it), run once per dataset at
+        # the pretraining seed; ODT+TD3 and its control start from its checkpoint (--pretraining-from), which is
+        # bitwise the run that pretrains itself with the same --pretrain-seed (tests/test_odt_td3.py), so the 6 runs
+        # of a dataset pretrain once instead of 6 times (about 1.5 h each here)
+        "odt_td3_pretraining": Method(
+            "odt_td3.py", ("--mode", "odt_td3", "--iterations", "0"), "ODT+TD3 (pretrained)", shared=True
+        ),  # fmt: skip
+        "odt_td3_shared": Method(
+            "odt_td3.py", ("--mode", "odt_td3"), "ODT+TD3", "odt_td3_pretraining", "--pretraining-from"
+        ),  # fmt: skip
         # ODT from the shared DT (ODT's own pretraining is this DT's objective): odt_td3.py's odt mode finetunes a
         # pretrain_dt.py checkpoint; that DT uses SiLU, ODT's GPT-2 ReLU, so the activation follows the checkpoint
         "odt_shared": Method("odt_td3.py", ("--mode", "odt", "--activation", "silu"), "ODT", "dt"),
         # Controls. ODT+TD3 with the RL term off: the same updates on the same replay (83% offline steps), so what
         # ODT+TD3 gains over it is the RL term's, not more supervised training on a DT that was not converged
-        "odt_td3_no_rl": Method("odt_td3.py", ("--mode", "odt_td3", "--alpha", "0"), "ODT+TD3, RL term off"),
+        "odt_td3_no_rl": Method(
+            "odt_td3.py",
+            ("--mode", "odt_td3", "--alpha", "0"),
+            "ODT+TD3, RL term off",
+            "odt_td3_pretraining",
+            "--pretraining-from",
+        ),
         # GRPO-DT acting at context 5 instead of the preset's 1 (the shared DT scores higher there)
         "grpo_dt_c5": Method("grpo_dt.py", ("--c-online", "5"), "GRPO-DT, c_online 5", "dt"),
         # README's own random-data DT (300 updates, lr 1e-3, warmup 30), and GRPO-DT at the paper's configuration
@@ -404,8 +425,8 @@ METHODS.update(
         "grpo_dt_readme": Method("grpo_dt.py", (), "GRPO-DT from README's DT", "dt_readme"),
     }
 )
-PAPER_STUDY_METHODS = ("dt", "iql", "odt_shared", "odt_td3", "ppo_dt", "grpo_dt", "q_grpo_dt")
-PAPER_CONTROLS = ("odt_td3", "odt_td3_no_rl", "grpo_dt", "grpo_dt_c5")
+PAPER_STUDY_METHODS = ("dt", "iql", "odt_shared", "odt_td3_shared", "ppo_dt", "grpo_dt", "q_grpo_dt")
+PAPER_CONTROLS = ("odt_td3_shared", "odt_td3_no_rl", "grpo_dt", "grpo_dt_c5")
 ARTEFACTS["study-paper"] = Artefact(
     "Table 1 and Fig. exp_main at the paper's per-iteration configuration, on 2 CPU cores",
     "curves",
@@ -453,12 +474,14 @@ PAPER_RANDOM = os.path.join(os.environ.get("PUREDT_STUDY_DATA", "data"),
 PAPER_DT = (*SMALL_MODEL, "--batch-size", "64", "--learning-rate", "1e-3", "--warmup-steps", "500",
             "--num-updates", PAPER_PRETRAIN_UPDATES, "--eval-context", PROTOCOL_CONTEXT, "--eval-rtg", PROTOCOL_RTG,
             "--no-cuda")  # fmt: skip
-# ODT+TD3 pretrains itself (its DT is deterministic and its critic trains during pretraining): the shared DT's
+# ODT+TD3 pretrains itself (its DT is deterministic and its critic trains during pretraining), once per dataset
+# (odt_td3_pretraining, at the pretraining seed; its runs continue from it): the shared DT's
 # length, data, model and recipe (batch 64, lr 1e-3, warmup 500, the pretraining seed), online at Yan et al.'s
 # per-iteration settings (odt_td3.py's presets: 300 actor updates of batch 256 at context 20, one trajectory, eval
 # context 5, lr 1e-4). ODT (odt_shared) finetunes the shared DT instead; the pretraining flags do not apply to it.
 PAPER_ODT_TD3 = ("--iterations", BASELINE_ITERATIONS, *SMALL_MODEL, *PROTOCOL, "--no-cuda")  # every odt_td3.py run
-# the runs that pretrain in odt_td3.py (not odt_shared, which finetunes the shared DT: there is no pretraining to set)
+# the odt_td3.py runs with ODT+TD3's pretraining: the pretraining itself and the runs started from it, which must
+# name the same flags (not odt_shared, which finetunes the shared DT: there is no pretraining to set)
 PAPER_ODT_TD3_PRETRAIN = ("--pretrain-updates", PAPER_PRETRAIN_UPDATES, "--pretrain-batch-size", "64",
                           "--pretrain-learning-rate", "1e-3", "--warmup-steps", "500",
                           "--pretrain-seed", str(PAPER_PRETRAIN_SEED))  # fmt: skip
@@ -476,7 +499,8 @@ SCALES["cpu-paper"] = Scale(
         "ppo_dt.py": ("--iterations", PAPER_ITERATIONS, *PROTOCOL, "--no-cuda"),
         "q_grpo_dt.py": ("--iterations", PAPER_ITERATIONS, *PROTOCOL, "--no-cuda"),
         "odt_td3.py": PAPER_ODT_TD3,
-        "odt_td3": PAPER_ODT_TD3_PRETRAIN,
+        "odt_td3_pretraining": PAPER_ODT_TD3_PRETRAIN,
+        "odt_td3_shared": PAPER_ODT_TD3_PRETRAIN,  # a run --pretraining-from another must set its pretraining flags
         "odt_td3_no_rl": PAPER_ODT_TD3_PRETRAIN,
         # Yan et al.'s IQL per iteration (300 critic steps, each followed by an actor step, batch 256); its critic
         # pretrains for as many steps as the DT did (iql.py's default: the checkpoint's update count)

@@ -748,9 +748,10 @@ def test_cpu_paper_dry_run_lists_every_run_of_the_study(tmp_path):
         argv += ["--runs-dir", runs_dir]
         out = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, check=True).stdout
         counts[artefact] = [line for line in out.splitlines() if line.startswith("python ")]
-    # main: 2 datasets x (1 shared DT + 6 methods x 3 seeds); controls: 2 new methods x 3 seeds per dataset (ODT+TD3
-    # and GRPO-DT are the main panel's runs); README's DT and GRPO-DT from it (3 seeds) on hopper-random
-    assert len(counts["study-paper"]) == 2 * (1 + 6 * 3) + 2 * 2 * 3 + (1 + 3)
+    # main: 2 datasets x (1 shared DT + ODT+TD3's one pretraining + 6 methods x 3 seeds); controls: 2 new methods x 3
+    # seeds per dataset (ODT+TD3 and GRPO-DT are the main panel's runs); README's DT and GRPO-DT from it (3 seeds) on
+    # hopper-random
+    assert len(counts["study-paper"]) == 2 * (1 + 1 + 6 * 3) + 2 * 2 * 3 + (1 + 3)
     # the SAC data's shared DT, GRPO-DT and its 4 ablations, 2 seeds each
     assert len(counts["study-paper-ablation"]) == 1 + 5 * 2
     assert len(set(counts["study-paper"])) == len(counts["study-paper"])  # each run once
@@ -762,8 +763,10 @@ def test_cpu_paper_seeds_are_new_and_every_method_starts_from_the_one_shared_dt(
     old = {r.seed for a in ("study", "study-ablation") for r in build_plan(a, "cpu", check_tree=False).runs}
     assert old == {1, 2, 3}
     runs = paper_study_runs("study-paper", runs_dir) + paper_study_runs("study-paper-ablation", runs_dir)
-    pretrain = {r.seed for r in runs if r.script == "pretrain_dt.py"}
-    finetune = {r.seed for r in runs if r.script != "pretrain_dt.py"}
+    shared = [r for r in runs if r.script == "pretrain_dt.py" or registry.METHODS[r.method].shared]
+    assert {r.method for r in shared} == {"dt", "dt_readme", "odt_td3_pretraining"}
+    pretrain = {r.seed for r in shared}
+    finetune = {r.seed for r in runs if r not in shared}
     assert pretrain == {registry.PAPER_PRETRAIN_SEED} and finetune == set(registry.PAPER_SEEDS)
     assert not (old & (pretrain | finetune)) and not (pretrain & finetune)
     by_key = {r.key: r for r in runs}
@@ -771,12 +774,15 @@ def test_cpu_paper_seeds_are_new_and_every_method_starts_from_the_one_shared_dt(
         if registry.METHODS[run.method].pretrained:
             dt = by_key[run.after]
             assert (dt.dataset, dt.seed) == (run.dataset, registry.PAPER_PRETRAIN_SEED)
-            assert run.argv[run.argv.index("--pretrained-path") + 1] == os.path.join(dt.run_dir, "checkpoint.pt")
+            start_flag = registry.METHODS[run.method].start_flag
+            assert run.argv[run.argv.index(start_flag) + 1] == os.path.join(dt.run_dir, "checkpoint.pt")
         if run.script in registry.DATA_SCRIPTS:  # one data file per dataset, the DT's, whatever the run's seed
             path = run.argv[run.argv.index("--dataset-path") + 1]
             assert path == {"hopper-random-v2": registry.PAPER_RANDOM, "hopper-medium-v2": registry.SHARED_HOPPER}[
                 run.dataset]  # fmt: skip
-    odt_td3 = [r for r in runs if r.method in ("odt_td3", "odt_td3_no_rl")]  # pretrains itself: as the DT does
+    # ODT+TD3's pretraining (run once, then its runs start from it): as the DT's
+    odt_td3 = [r for r in runs if r.method in ("odt_td3_pretraining", "odt_td3_shared", "odt_td3_no_rl")]
+    assert {by_key[r.after].method for r in odt_td3 if r.after} == {"odt_td3_pretraining"}
     dt_args = vars(parsed(next(r for r in runs if r.method == "dt")))
     for run in odt_td3:
         flags = parse_flags(run.argv)
@@ -789,7 +795,8 @@ def test_cpu_paper_seeds_are_new_and_every_method_starts_from_the_one_shared_dt(
 # what each script's runs may set beside the preset: bookkeeping, the budget, and the stated deviations (comments
 # at SCALES["cpu-paper"]); everything else must be what the script's preset resolves to for the dataset
 # the protocol flags add evaluations only: no training value changes
-BOOKKEEPING = {"env_id", "seed", "run_dir", "resume", "pretrained_path", "cuda", "dataset_path", "iterations",
+BOOKKEEPING = {"env_id", "seed", "run_dir", "resume", "pretrained_path", "pretraining_from", "cuda", "dataset_path",
+               "iterations",
                "protocol_context", "protocol_rtg", "eval_stochastic"}  # fmt: skip
 PAPER_DEVIATIONS = {
     "pretrain_dt.py": {"hidden_size", "n_layer", "n_head", "batch_size", "learning_rate", "warmup_steps",
@@ -808,13 +815,14 @@ def test_cpu_paper_runs_every_method_at_its_preset(tmp_path):
         method_flags = list(registry.METHODS[run.method].flags)
         own = {f[2:].replace("-", "_") for f in parse_flags(method_flags)}
         base = [*method_flags, "--env-id", run.dataset, "--seed", str(run.seed), "--run-dir", run.run_dir]
-        if "--pretrained-path" in argv:
-            base += ["--pretrained-path", argv[argv.index("--pretrained-path") + 1]]
+        for start_flag in ("--pretrained-path", "--pretraining-from"):
+            if start_flag in argv:
+                base += [start_flag, argv[argv.index(start_flag) + 1]]
         got = vars(module.resolve(tyro.cli(module.Args, args=argv)))
         preset = vars(module.resolve(tyro.cli(module.Args, args=base)))
         diff = {k for k in got if got[k] != preset[k]}
         assert diff <= BOOKKEEPING | PAPER_DEVIATIONS.get(run.script, set()) | own, (run.key, diff)
-        if run.script != "pretrain_dt.py":
+        if run.script != "pretrain_dt.py" and not registry.METHODS[run.method].shared:
             assert got["iterations"] >= (100 if run.script in ("grpo_dt.py", "ppo_dt.py") else 1), run.key
             assert not got["cuda"]
         checked.add(run.method)
@@ -826,4 +834,4 @@ def test_cpu_paper_runs_every_method_at_its_preset(tmp_path):
         if run.method == "grpo_dt_leval100":
             assert got["l_eval"] == 100
     assert checked == {m for a in ("study-paper", "study-paper-ablation") for p in registry.ARTEFACTS[a].panels
-                       for m in p.methods}  # fmt: skip
+                       for m in p.methods} | {"odt_td3_pretraining"}  # fmt: skip
