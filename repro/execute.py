@@ -7,6 +7,8 @@ script writes (config.json, metrics.jsonl, checkpoint.pt):
 - ``repro.json``: the command the run belongs to, written before it starts, and ``finished`` with the
   counters read from its last checkpoint once it has finished; ``wall_s``, the seconds of the attempts
   that returned (an attempt killed with the runner is not counted: the report's wall time is a floor);
+  ``commits``, the git commit of the tree each attempt ran from (``+modified`` when tracked files differed from
+  it), so that the report can say what code made the numbers;
 - ``repro.log``: the script's output, appended over restarts.
 
 "Finished" is what the scripts record in checkpoint.pt: pretrain_dt.py's ``finished`` flag, or the
@@ -116,8 +118,11 @@ def execute_run(run) -> Result:
             return Result(run.key, "skipped", log)
         os.makedirs(run.run_dir, exist_ok=True)
         previous = read_marker(run.run_dir) or {}
+        commits = list(previous.get("commits", []))
+        if (commit := tree_commit(run.repo)) not in commits:
+            commits.append(commit)
         write_marker(run.run_dir, {"identity": run.identity, "command": run.display(), "finished": False,
-                                   "wall_s": float(previous.get("wall_s", 0.0))})  # fmt: skip
+                                   "wall_s": float(previous.get("wall_s", 0.0)), "commits": commits})  # fmt: skip
         env = {**os.environ, **run.env}
         with open(log, "a") as f:
             f.write(f"\n# repro {time.strftime('%Y-%m-%d %H:%M:%S')} ({f'{state} {why}'.strip()}): {run.display()}\n")
@@ -135,6 +140,19 @@ def execute_run(run) -> Result:
         return Result(run.key, "done", log, seconds, "", state == "partial")
     except Exception as e:  # a launcher must hear of every failure, whatever it is
         return Result(run.key, "failed", log, time.time() - t0, f"{type(e).__name__}: {e}")
+
+
+def tree_commit(repo: str) -> str:
+    """The commit ``repo`` is at, with ``+modified`` when a tracked file differs from it; "unknown" outside git."""
+
+    def git(*argv):
+        return subprocess.run(["git", "-C", repo, *argv], capture_output=True, text=True, check=True).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "--short=12", "HEAD")
+        return commit + ("+modified" if git("status", "--porcelain", "--untracked-files=no") else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 def finish_marker(run, progress: Optional[dict] = None) -> None:

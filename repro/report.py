@@ -479,6 +479,12 @@ def portable(source: str) -> str:
     return source.replace(beside, ".." + os.sep).replace(os.path.expanduser("~") + os.sep, "~" + os.sep)
 
 
+def run_commits(plan: Plan) -> list[tuple[str, int]]:
+    """(commit, runs) for the commits the runner recorded in the plan's run directories, most runs first."""
+    counts = Counter(c for run in plan.runs for c in (read_marker(run.run_dir) or {}).get("commits", []))
+    return sorted(counts.items(), key=lambda item: (-item[1], item[0]))
+
+
 def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[str]:
     """Write <out_dir>/<artefact>.md (and the figures' PNGs), and fill this artefact's blocks in each markdown file
     of ``embed`` (see BLOCK); returns the paths written. A missing file or a wrong block raises PlanError before
@@ -560,6 +566,10 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
             for n in notes:
                 if n.startswith("NON-FINITE"):
                     print(f"warning: {n}", file=sys.stderr)
+    commits = run_commits(plan)
+    if commits:
+        md += ["Code: the runs ran from " + ", ".join(f"commit {c} ({n} run{'s' * (n > 1)})" for c, n in commits)
+               + " (repro.json's `commits`; a run resumed at another commit counts under each).", ""]  # fmt: skip
     if plan.left_out:
         md += ["What this scale and tree leave out or substitute:", *[f"- {n}" for n in plan.left_out], ""]
     path = os.path.join(out_dir, f"{name}.md")

@@ -19,7 +19,7 @@ import pytest
 import tyro
 
 import repro.registry as registry
-from repro.execute import execute_run, read_marker
+from repro.execute import execute_run, read_marker, tree_commit
 from repro.launch import LaunchOptions, launch
 from repro.paper import TABLE1
 from repro.plan import (
@@ -393,6 +393,7 @@ def test_a_run_killed_in_the_middle_resumes(tiny):
     assert iterations == list(range(9))  # each iteration once, none lost, none repeated
     marker = read_marker(grpo.run_dir)
     assert marker["finished"]
+    assert marker["commits"] == [tree_commit(REPO)]  # both attempts ran from this tree: one commit recorded
     # wall time sums the attempts that returned: the killed one never did, so only the resumed one counts
     assert marker["wall_s"] == result.seconds > 0
 
@@ -454,7 +455,7 @@ def test_a_run_dir_of_another_command_is_not_touched(tiny):
 
 # ---------------------------------------------------------------------------------------------
 # Report
-def fake_run(run, finals, env_step=100, updates=8, finished=True, wall_s=None, extra=None):
+def fake_run(run, finals, env_step=100, updates=8, finished=True, wall_s=None, extra=None, commits=None):
     """A run directory as a finetuning script leaves it: iteration 0 (pretrained) then one row per iteration
     (``extra(i)``: more metrics for iteration i >= 1)."""
     os.makedirs(run.run_dir, exist_ok=True)
@@ -466,19 +467,24 @@ def fake_run(run, finals, env_step=100, updates=8, finished=True, wall_s=None, e
         json.dump({"dataset_source": "generated:test"}, f)
     with open(os.path.join(run.run_dir, "repro.json"), "w") as f:
         json.dump({"identity": run.identity, "finished": finished, "iteration": len(finals) - 1,
-                   "updates": updates, **({"wall_s": wall_s} if wall_s is not None else {})}, f)  # fmt: skip
+                   "updates": updates, **({"wall_s": wall_s} if wall_s is not None else {}),
+                   **({"commits": commits} if commits else {})}, f)  # fmt: skip
 
 
 def test_report_builds_the_table_and_figures_from_run_dirs(tmp_path):
     runs_dir = str(tmp_path / "runs")
     plan = build_plan("results", "paper", ["hopper-random-v2"], ["grpo_dt", "ppo_dt"], 2, runs_dir, check_tree=False)
     runs = {(r.method, r.seed): r for r in plan.runs}
-    fake_run(runs[("grpo_dt", 1)], [2.0, 50.0, 10.0, 20.0, 30.0], env_step=100, updates=8, wall_s=120.0)
-    fake_run(runs[("grpo_dt", 2)], [2.0, 30.0, 20.0, 40.0, 60.0], env_step=300, updates=16, wall_s=240.0)
+    fake_run(runs[("grpo_dt", 1)], [2.0, 50.0, 10.0, 20.0, 30.0], env_step=100, updates=8, wall_s=120.0,
+             commits=["a2359e6aaaaa", "137f79fbbbbb"])  # fmt: skip
+    fake_run(runs[("grpo_dt", 2)], [2.0, 30.0, 20.0, 40.0, 60.0], env_step=300, updates=16, wall_s=240.0,
+             commits=["137f79fbbbbb"])  # fmt: skip
     fake_run(runs[("ppo_dt", 1)], [2.0, 5.0, float("nan")])
     fake_run(runs[("ppo_dt", 2)], [2.0, 5.0], finished=False)
     (md_path,) = write_report(plan, str(tmp_path / "out"))
     md = open(md_path).read()
+    # the code that made the numbers: each commit a run ran from (one run resumed at another commit counts twice)
+    assert "ran from commit 137f79fbbbbb (2 runs), commit a2359e6aaaaa (1 run)" in md
     row = next(line for line in md.splitlines() if "| GRPO-DT |" in line)
     cells = [c.strip() for c in row.strip("|").split("|")]
     # final = mean of the last 3 evaluations: 20 and 40; best 50 and 60; env steps 400 and 1200; updates 8 and
@@ -835,3 +841,23 @@ def test_cpu_paper_runs_every_method_at_its_preset(tmp_path):
             assert got["l_eval"] == 100
     assert checked == {m for a in ("study-paper", "study-paper-ablation") for p in registry.ARTEFACTS[a].panels
                        for m in p.methods} | {"odt_td3_pretraining"}  # fmt: skip
+
+
+def test_the_runner_records_the_commit_of_the_tree_each_attempt_ran_from(tmp_path):
+    repo = tmp_path / "repo"
+    repo.mkdir()
+
+    def git(*argv):
+        return subprocess.run(["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t", *argv],
+                              capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+
+    assert tree_commit(str(repo)) == "unknown"  # not a git tree
+    git("init", "-q")
+    (repo / "a.py").write_text("x = 1\n")
+    git("add", "a.py")
+    git("commit", "-q", "-m", "first")
+    head = git("rev-parse", "--short=12", "HEAD")
+    (repo / "untracked.txt").write_text("an untracked file changes no code that ran\n")
+    assert tree_commit(str(repo)) == head
+    (repo / "a.py").write_text("x = 2\n")
+    assert tree_commit(str(repo)) == head + "+modified"
