@@ -2,15 +2,21 @@
 
 import ctypes.util
 import os
+import subprocess
+import sys
 
 import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+from helpers import ROOT
 
 import grpo_dt
+from common.checkpoint import load_checkpoint, save_checkpoint
 from common.model import DecisionTransformer, DTConfig
-from common.video import FRAME_SKIP, record_episode
+from common.video import FRAME_SKIP, LABEL_HEIGHT, record_episode, side_by_side
+from common.video import Args as VideoArgs
+from common.video import main as video_main
 
 if os.environ.get("MUJOCO_GL", "egl") == "egl" and ctypes.util.find_library("EGL") is None:
     # The one skip left in the suite: libEGL is a system library (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri),
@@ -51,3 +57,43 @@ def test_another_target_return_is_another_episode(tmp_path):
     a = record_episode(model, "hopper-medium-v2", str(tmp_path / "a.gif"), 100.0, 1, mean, std, 1e-3, 3, "cpu")
     b = record_episode(model, "hopper-medium-v2", str(tmp_path / "b.gif"), 9000.0, 1, mean, std, 1e-3, 3, "cpu")
     assert a["return"] != b["return"] and os.path.getsize(tmp_path / "a.gif") > 1000
+
+
+def test_side_by_side_holds_a_finished_clip_darkened_and_labels_each(tmp_path):
+    red = [np.full((10, 12, 3), (200, 0, 0), np.uint8)] * 3
+    blue = [np.full((10, 12, 3), (0, 0, 200), np.uint8) + i for i in range(5)]
+    out = side_by_side([red, blue], ["pretrained DT", "GRPO-DT"])
+    assert len(out) == 5 and out[0].shape == (10 + LABEL_HEIGHT, 24, 3)
+    body = [frame[LABEL_HEIGHT:] for frame in out]
+    assert (body[2][:, :12] == (200, 0, 0)).all() and (body[4][:, :12] == (100, 0, 0)).all()  # ended: held, darker
+    assert all((body[i][:, 12:] == blue[i]).all() for i in range(5))  # the longer clip plays on, frame by frame
+    left, right = out[0][:LABEL_HEIGHT, :12], out[0][:LABEL_HEIGHT, 12:]
+    assert (left < 128).any() and (right < 128).any() and not np.array_equal(left, right)  # two captions, drawn
+    with pytest.raises(ValueError, match="one label per clip"):
+        side_by_side([red, blue], ["only one"])
+
+
+def test_side_by_side_gif_of_two_checkpoints_shows_their_evaluation_episodes(tmp_path, tiny_checkpoint):
+    other = str(tmp_path / "other.pt")
+    model, ck = load_checkpoint(tiny_checkpoint)
+    torch.manual_seed(7)
+    policy = DecisionTransformer(model.cfg)  # another policy, the same statistics
+    save_checkpoint(other, policy, **{k: ck[k] for k in ("state_mean", "state_std", "rtg_scale", "eval_rtg",
+                                                         "eval_context", "dataset")})  # fmt: skip
+    out = str(tmp_path / "side.gif")
+    episodes = video_main(VideoArgs((tiny_checkpoint, other), ("DT", "finetuned"), out, seed=10_007, max_steps=30))
+    for episode, path in zip(episodes, (tiny_checkpoint, other)):  # each panel is that checkpoint's own episode
+        m, c = load_checkpoint(path)
+        alone = record_episode(m, "hopper-random-v2", str(tmp_path / "alone.gif"), 3600, 1, c["state_mean"],
+                               c["state_std"], 1e-3, 10_007, "cpu", max_steps=30)  # fmt: skip
+        assert (episode["return"], episode["length"]) == (alone["return"], alone["length"])
+    assert episodes[0]["return"] != episodes[1]["return"]
+    frames = iio.imread(out, index=None)
+    longest = max(e["length"] for e in episodes)  # 30 steps, cut there: the first frame and every FRAME_SKIP-th
+    assert longest == 30 and frames.shape == (1 + 30 // FRAME_SKIP, 240 + LABEL_HEIGHT, 480, 3)
+    # a user mistake: one line, nothing written
+    refused = subprocess.run([sys.executable, "-m", "common.video", "--checkpoints", tiny_checkpoint, other,
+                              "--labels", "one", "--out", str(tmp_path / "no.gif")], cwd=ROOT, capture_output=True,
+                             text=True)  # fmt: skip
+    assert refused.returncode != 0 and refused.stderr.strip() == "error: --labels: 1 labels for 2 checkpoints"
+    assert not (tmp_path / "no.gif").exists()
