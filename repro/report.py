@@ -334,18 +334,25 @@ BLOCK = re.compile(
 )
 
 
+# Every block a report can make; "protocol", "budgets", "seeds" and "diagnostics" only once a finished run logs what
+# they show, so a study's page can carry them from its start (its runs span sessions)
+BLOCKS = ("table", "summary", "protocol", "budgets", "seeds", "diagnostics")
+NOT_YET = "_No finished run logs this yet._"
+
+
 def embed_blocks(text: str, path: str, artefact: str, blocks: dict[str, str]) -> str:
-    """``text`` with every ``artefact`` block replaced by the generated one; PlanError when it names a block this
-    report does not make, or holds none of this artefact's."""
+    """``text`` with every ``artefact`` block replaced by the generated one (a known block the runs cannot fill yet:
+    by NOT_YET, never left with older numbers); PlanError when it names a block no report makes, or holds none of
+    this artefact's."""
     found = []
 
     def replace(m: re.Match) -> str:
         if m["artefact"] != artefact:
             return m.group(0)
-        if m["block"] not in blocks:
+        if m["block"] not in blocks and m["block"] not in BLOCKS:
             raise PlanError(f"{path}: no block {m['block']!r} in the {artefact} report (it has {', '.join(blocks)})")
         found.append(m["block"])
-        return m.group(1) + blocks[m["block"]] + "\n" + m["end"]
+        return m.group(1) + blocks.get(m["block"], NOT_YET) + "\n" + m["end"]
 
     new = BLOCK.sub(replace, text)
     if not found:

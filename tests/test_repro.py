@@ -561,6 +561,11 @@ def test_report_fills_its_blocks_in_a_markdown_file_and_nothing_else(tmp_path):
     rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in text.splitlines() if "-DT |" in line}
     # GRPO-DT: start (2+4)/2, final (20, 40) -> 30 ± 10, best (50, 60) -> 55; PPO-DT: one seed of two, no spread
     assert rows == {"GRPO-DT": "3.00 → 30.00 ± 10.00 (55.00)", "PPO-DT": "3.00 → 7.00 (9.00), 1 of 2 seeds"}
+    # a block these runs cannot fill yet (no run logs the common protocol) says so; its old numbers do not stay
+    waiting = tmp_path / "waiting.md"
+    waiting.write_text("<!-- repro:results:protocol -->\nold numbers\n<!-- /repro -->\n")
+    write_report(plan, str(tmp_path / "out"), [str(waiting)])
+    assert waiting.read_text() == "<!-- repro:results:protocol -->\n_No finished run logs this yet._\n<!-- /repro -->\n"
 
     # a mistake changes nothing on disk: a block this report does not make, a file without a block, a missing file
     for bad_text, why in [("<!-- repro:results:curves -->\nx\n<!-- /repro -->\n", "no block 'curves'"),
