@@ -479,7 +479,10 @@ PAPER_DT = (*SMALL_MODEL, "--batch-size", "64", "--learning-rate", "1e-3", "--wa
 # length, data, model and recipe (batch 64, lr 1e-3, warmup 500, the pretraining seed), online at Yan et al.'s
 # per-iteration settings (odt_td3.py's presets: 300 actor updates of batch 256 at context 20, one trajectory, eval
 # context 5, lr 1e-4). ODT (odt_shared) finetunes the shared DT instead; the pretraining flags do not apply to it.
-PAPER_ODT_TD3 = ("--iterations", BASELINE_ITERATIONS, *SMALL_MODEL, *PROTOCOL, "--no-cuda")  # every odt_td3.py run
+# A baseline's iteration takes about 6 minutes here: a checkpoint after each (the default, every 10, would lose up to
+# an hour of a 2-hour run to an interruption; a checkpoint changes no number: tests/test_run_dirs.py)
+BASELINE_SAVE = ("--save-every", "1")
+PAPER_ODT_TD3 = ("--iterations", BASELINE_ITERATIONS, *BASELINE_SAVE, *SMALL_MODEL, *PROTOCOL, "--no-cuda")  # every run
 # the odt_td3.py runs with ODT+TD3's pretraining: the pretraining itself and the runs started from it, which must
 # name the same flags (not odt_shared, which finetunes the shared DT: there is no pretraining to set)
 PAPER_ODT_TD3_PRETRAIN = ("--pretrain-updates", PAPER_PRETRAIN_UPDATES, "--pretrain-batch-size", "64",
@@ -504,7 +507,7 @@ SCALES["cpu-paper"] = Scale(
         "odt_td3_no_rl": PAPER_ODT_TD3_PRETRAIN,
         # Yan et al.'s IQL per iteration (300 critic steps, each followed by an actor step, batch 256); its critic
         # pretrains for as many steps as the DT did (iql.py's default: the checkpoint's update count)
-        "iql.py": ("--iterations", BASELINE_ITERATIONS, *PROTOCOL, "--no-cuda"),
+        "iql.py": ("--iterations", BASELINE_ITERATIONS, *BASELINE_SAVE, *PROTOCOL, "--no-cuda"),
     },
     datasets={
         "hopper-random-v2": ("--dataset-path", PAPER_RANDOM),

@@ -807,7 +807,7 @@ def test_cpu_paper_seeds_are_new_and_every_method_starts_from_the_one_shared_dt(
 # at SCALES["cpu-paper"]); everything else must be what the script's preset resolves to for the dataset
 # the protocol flags add evaluations only: no training value changes
 BOOKKEEPING = {"env_id", "seed", "run_dir", "resume", "pretrained_path", "pretraining_from", "cuda", "dataset_path",
-               "iterations",
+               "iterations", "save_every",
                "protocol_context", "protocol_rtg", "eval_stochastic"}  # fmt: skip
 PAPER_DEVIATIONS = {
     "pretrain_dt.py": {"hidden_size", "n_layer", "n_head", "batch_size", "learning_rate", "warmup_steps",
