@@ -280,6 +280,31 @@ def protocol_markdown(plan: Plan, cells: dict) -> str:
     return "\n".join(lines)
 
 
+def shared_dt_markdown(plan: Plan, cells: dict) -> Optional[str]:
+    """Per dataset with a finished shared DT ("dt") and GRPO-DT runs from it: the DT's updates, its entropy on the
+    data at the end of pretraining (train/entropy), its mean-action score under its own evaluation, and at GRPO-DT's
+    acting context and target (iteration 0 of GRPO-DT's runs, finished or not: the same weights) the mean action's
+    score, the sampled policy's, the gap between them and the entropy along the sampled rollouts. None when no
+    dataset has both."""
+    lines = ["| dataset | DT updates | entropy on the data (nats) | mean action, DT's evaluation | at GRPO-DT's acting "
+             "context: mean action | sampled | gap | entropy along the sampled rollouts | seeds |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for dataset in dict.fromkeys(d for _, datasets, _ in plan.panels for d in datasets):
+        dt = [s for s in cells.get((dataset, "dt"), []) if s["finished"]]
+        starts = [read_rows(s["run_dir"])[0] for s in cells.get((dataset, "grpo_dt"), [])]
+        starts = [r for r in starts if r.get("iteration") == 0 and STOCHASTIC_METRIC in r]
+        if not dt or not starts:
+            continue
+        entropy = [r["train/entropy"] for r in read_rows(dt[0]["run_dir"]) if "train/entropy" in r]
+        mean_action = mean_std(r[METRIC] for r in starts)
+        sampled = mean_std(r[STOCHASTIC_METRIC] for r in starts)
+        cols = (dataset, dt[0]["updates"], f"{entropy[-1]:.2f}" if entropy else "-", f"{dt[0]['final']:.2f}",
+                fmt(*mean_action), fmt(*sampled), f"{mean_action[0] - sampled[0]:.2f}",
+                fmt(*mean_std(r["eval/stochastic_entropy"] for r in starts)), len(starts))  # fmt: skip
+        lines.append("| " + " | ".join(str(c) for c in cols) + " |")
+    return "\n".join(lines) if len(lines) > 2 else None
+
+
 def per_seed_markdown(plan: Plan, cells: dict) -> str:
     """One row per finished run: its seed, common-protocol and native start -> final, and its budgets."""
     lines = ["| dataset | method | seed | common: start → final | native: start → final | iterations | env steps | "
@@ -334,9 +359,9 @@ BLOCK = re.compile(
 )
 
 
-# Every block a report can make; "protocol", "budgets", "seeds" and "diagnostics" only once a finished run logs what
-# they show, so a study's page can carry them from its start (its runs span sessions)
-BLOCKS = ("table", "summary", "protocol", "budgets", "seeds", "diagnostics")
+# Every block a report can make; "protocol", "budgets", "seeds", "diagnostics" and "dt" (the shared DT) only once a
+# finished run logs what they show, so a study's page can carry them from its start (its runs span sessions)
+BLOCKS = ("table", "summary", "protocol", "budgets", "seeds", "diagnostics", "dt")
 NOT_YET = "_No finished run logs this yet._"
 
 
@@ -526,6 +551,10 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
                    blocks["protocol"], "", "At equal budgets (in brackets: the budget, the least every run reached; "
                    "the online phase only, the protocol's evaluations left out of the minutes):", "",
                    blocks["budgets"], "", "Per seed:", "", blocks["seeds"], ""]  # fmt: skip
+        if (shared := shared_dt_markdown(plan, cells)) is not None:
+            blocks["dt"] = shared
+            md += ["The shared DT: its entropy, and its sampled policy against its mean action (GRPO-DT's rollouts "
+                   "sample it; every score above is the mean action's):", "", shared, ""]  # fmt: skip
         if any(s["finished"] and s["diag"] for runs in cells.values() for s in runs):
             blocks["diagnostics"] = diagnostics_markdown(plan, cells)
             md += [f"Diagnostics (mean over each run's last {DIAG_ITERS} iterations, then mean ± std over seeds):", "",

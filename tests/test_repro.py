@@ -866,3 +866,36 @@ def test_the_runner_records_the_commit_of_the_tree_each_attempt_ran_from(tmp_pat
     assert tree_commit(str(repo)) == head
     (repo / "a.py").write_text("x = 2\n")
     assert tree_commit(str(repo)) == head + "+modified"
+
+
+def test_report_gives_the_shared_dts_entropy_and_its_sampled_policy_against_its_mean_action(tmp_path):
+    runs_dir = str(tmp_path / "runs")
+    plan = build_plan("study-paper", "cpu-paper", ["hopper-medium-v2"], ["dt", "grpo_dt"], 2, runs_dir,
+                      check_tree=False)  # fmt: skip
+    runs = {(r.method, r.seed): r for r in plan.runs}
+    dt = runs[("dt", registry.PAPER_PRETRAIN_SEED)]
+    os.makedirs(dt.run_dir)
+    rows = [
+        {"update": 1000, "train/entropy": 0.07},
+        {"update": 1000, "eval/normalized_score": 18.0},
+        {"update": 5000, "train/entropy": -1.0},
+        {"update": 5000, "eval/normalized_score": 29.6},
+    ]
+    open(os.path.join(dt.run_dir, "metrics.jsonl"), "w").write("".join(json.dumps(r) + "\n" for r in rows))
+    with open(os.path.join(dt.run_dir, "repro.json"), "w") as f:
+        json.dump({"identity": dt.identity, "finished": True, "updates": 5000}, f)
+
+    for seed, (mean_action, sampled, entropy) in zip(registry.PAPER_SEEDS, [(30.0, 20.0, -1.2), (32.0, 26.0, -1.0)]):
+        fake_run(runs[("grpo_dt", seed)], [mean_action, 40.0], finished=seed == registry.PAPER_SEEDS[0])
+        path = os.path.join(runs[("grpo_dt", seed)].run_dir, "metrics.jsonl")
+        lines = [json.loads(line) for line in open(path)]
+        lines[0].update({"eval/stochastic_score": sampled, "eval/stochastic_entropy": entropy})
+        open(path, "w").write("".join(json.dumps(r) + "\n" for r in lines))
+    (md_path,) = [p for p in write_report(plan, str(tmp_path / "out")) if p.endswith(".md")]
+    md = open(md_path).read()
+    row = next(line for line in md.splitlines() if line.startswith("| hopper-medium-v2 | 5000 |"))
+    # entropy at the last update; the DT's own score 29.6; mean action (30, 32) -> 31 ± 1, sampled (20, 26) -> 23 ± 3,
+    # gap 8; entropy (-1.2, -1.0) -> -1.1 ± 0.1; both seeds' iteration 0, the unfinished one's too
+    assert [c.strip() for c in row.strip("|").split("|")] == ["hopper-medium-v2", "5000", "-1.00", "29.60",
+                                                              "31.00 ± 1.00", "23.00 ± 3.00", "8.00",
+                                                              "-1.10 ± 0.10", "2"]  # fmt: skip
