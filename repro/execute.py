@@ -58,6 +58,9 @@ def checkpoint_progress(run_dir: str) -> Optional[dict]:
     if "iteration" in ck:  # finetuning scripts: finished when the last iteration is saved
         iteration = int(ck["iteration"])
         finished = bool(ck.get("finished", iteration >= int(args.get("iterations", float("inf")))))
+        # odt_td3.py's checkpoints inside its pretraining are iteration 0 too: a pretraining alone (--iterations 0)
+        # killed there is not finished
+        finished = finished and "pretrain_done" not in ck
     else:  # pretrain_dt.py
         iteration = int(ck.get("update", 0))
         finished = bool(ck.get("finished", False))

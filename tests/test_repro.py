@@ -16,10 +16,11 @@ import time
 
 import numpy as np
 import pytest
+import torch
 import tyro
 
 import repro.registry as registry
-from repro.execute import execute_run, read_marker, tree_commit
+from repro.execute import checkpoint_progress, execute_run, read_marker, tree_commit
 from repro.launch import LaunchOptions, launch
 from repro.paper import TABLE1
 from repro.plan import (
@@ -899,3 +900,14 @@ def test_report_gives_the_shared_dts_entropy_and_its_sampled_policy_against_its_
     assert [c.strip() for c in row.strip("|").split("|")] == ["hopper-medium-v2", "5000", "-1.00", "29.60",
                                                               "31.00 ± 1.00", "23.00 ± 3.00", "8.00",
                                                               "-1.10 ± 0.10", "2"]  # fmt: skip
+
+
+def test_a_pretraining_alone_killed_inside_its_pretraining_is_not_finished(tmp_path):
+    """odt_td3.py --iterations 0 saves iteration 0 inside its pretraining too (pretrain_done): the runner must resume
+    it, not start ODT+TD3's seeds from half a pretraining."""
+    args = {"iterations": 0, "pretrain_updates": 5000, "pretrained_path": None}
+    for name, extra, finished in [("inside", {"pretrain_done": 3000}, False), ("after", {}, True)]:
+        run_dir = tmp_path / name
+        run_dir.mkdir()
+        torch.save({"iteration": 0, "n_updates": 5000, "args": args, **extra}, run_dir / "checkpoint.pt")
+        assert checkpoint_progress(str(run_dir)) == {"finished": finished, "iteration": 0, "updates": 0}
