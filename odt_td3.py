@@ -766,20 +766,14 @@ if __name__ == "__main__":
         if args.pretraining_from is not None:
             source = torch.load(args.pretraining_from, map_location=device, weights_only=False)
             load_nets(nets, source, args)
-            n_updates, pstats = source["n_updates"], source["pretrain_stats"]
+            n_updates, pstats = source["n_updates"], source.get("pretrain_stats", {})
         elif args.pretrained_path is None:
-            n_updates, pstats = pretrain(
-                nets,
-                offline,
-                state_mean,
-                state_std,
-                args,
-                rng,
-                device,
-                target_entropy,
-                n_updates,
-                checkpoint=lambda done: save(0, done, pretrain_done=done),
-            )
+
+            def inside(done: int) -> None:  # a checkpoint inside the pretraining: a resume continues from here
+                save(0, done, pretrain_done=done)
+
+            n_updates, pstats = pretrain(nets, offline, state_mean, state_std, args, rng, device, target_entropy,
+                                         n_updates, inside)  # fmt: skip
         if args.pretrain_seed is not None:  # the online phase draws from --seed (rng in place: run saves its state)
             random.seed(args.seed)
             np.random.seed(args.seed)
