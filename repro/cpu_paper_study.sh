@@ -5,14 +5,25 @@
 # their checkpoint. About 35 h on 2 cores (repro/registry.py, SCALES["cpu-paper"]). Run it in the background from a
 # git worktree at one commit, so that the main tree can change meanwhile:
 #   nohup nice -n 19 repro/cpu_paper_study.sh >> study-paper.log 2>&1 &
-# The generated hopper-random stand-in must exist first (registry.PAPER_RANDOM says how it is written).
+# The run directories go to $STUDY_RUNS_DIR (default runs/repro, the runner's) and the generated hopper-random
+# stand-in to $PUREDT_STUDY_DATA (default data/, registry.PAPER_RANDOM); the script writes the stand-in when it is
+# missing. Both default to folders git ignores; where only what git sees of a tree is kept from one session to the
+# next (our development machines), point both at folders git does not ignore, or a restart loses the study.
 # Two runs share the 2 cores: a waiting libgomp thread sleeps instead of spinning (docs/grpo_dt.md "Speed"); the
 # scripts set this themselves, the environment makes it hold for every run of the study alike.
 export OMP_WAIT_POLICY=PASSIVE
 cd "$(dirname "$0")/.."
 if [ -f .venv/bin/activate ]; then . .venv/bin/activate; fi  # README's set-up
+# without the requirements every run below would fail the same way: say so once and stop
+python -c "import repro.cli" 2>/dev/null || {
+    echo "cpu_paper_study.sh: cannot import repro (install README's requirements into .venv first)" >&2; exit 1; }
+runs_dir=${STUDY_RUNS_DIR:-runs/repro}
+random_data=$(python -c "from repro.registry import PAPER_RANDOM; print(PAPER_RANDOM)")
+if [ ! -f "$random_data" ]; then  # the command registry.PAPER_RANDOM gives; deterministic (its seed)
+    python -m common.datasets --env-id hopper-random-v2 --n-steps 20000 --seed 100 --out "$random_data" || exit 1
+fi
 # a failed run stops only the runs that start from it (the runner says which); the rest of the study goes on
-run() { python -m repro run "$@" --scale cpu-paper --max-parallel 2; }
+run() { python -m repro run "$@" --scale cpu-paper --max-parallel 2 --runs-dir "$runs_dir"; }
 run study-paper --methods dt  # the two shared DTs, side by side
 for data in hopper-medium-v2 hopper-random-v2; do
     for seeds in 1 2 3; do
@@ -25,5 +36,6 @@ for data in hopper-medium-v2 hopper-random-v2; do
     done
 done
 run study-paper  # README's DT and GRPO-DT from it
-python -m repro report study-paper --scale cpu-paper --out docs/results --embed docs/results.md README.md
-python -m repro report study-paper-ablation --scale cpu-paper --out docs/results --embed docs/results.md
+report() { python -m repro report "$@" --scale cpu-paper --runs-dir "$runs_dir" --out docs/results; }
+report study-paper --embed docs/results.md README.md
+report study-paper-ablation --embed docs/results.md

@@ -466,8 +466,9 @@ ARTEFACTS["study-paper-ablation"] = Artefact(
 # ODT+TD3, IQL, Q-guided GRPO-DT's critic) as a file: the scripts generate a stand-in from their own --seed, so
 # finetuning seeds 101-103 would otherwise read three other datasets than the DT's. Written by
 #   python -m common.datasets --env-id hopper-random-v2 --n-steps 20000 --seed 100 --out <this path>
-# (20000 steps: README's main job and the cpu scale; seed 100: the pretraining seed). It lives in the study's tree
-# (data/, ignored by git; ../shared/data is read-only), or where PUREDT_STUDY_DATA says.
+# (20000 steps: README's main job and the cpu scale; seed 100: the pretraining seed); repro/cpu_paper_study.sh writes
+# it when it is missing. It lives in the study's tree (data/, ignored by git; ../shared/data is read-only), or where
+# PUREDT_STUDY_DATA says.
 PAPER_RANDOM = os.path.join(os.environ.get("PUREDT_STUDY_DATA", "data"),
                             "hopper-random-v2_uniform-random_20000steps_seed100.hdf5")  # fmt: skip
 # the shared DT; its eval flags make the DT row the common protocol's score (it logs context 20 beside it)
