@@ -5,6 +5,7 @@
 # their checkpoint. About 35 h on 2 cores (repro/registry.py, SCALES["cpu-paper"]). Run it in the background from a
 # git worktree at one commit, so that the main tree can change meanwhile:
 #   nohup nice -n 19 repro/cpu_paper_study.sh >> study-paper.log 2>&1 &
+# `repro/cpu_paper_study.sh --dry-run` prints every command in the study's order and starts or writes nothing.
 # The run directories go to $STUDY_RUNS_DIR (default runs/repro, the runner's) and the generated hopper-random
 # stand-in to $PUREDT_STUDY_DATA (default data/, registry.PAPER_RANDOM); the script writes the stand-in when it is
 # missing. Both default to folders git ignores; where only what git sees of a tree is kept from one session to the
@@ -17,13 +18,17 @@ if [ -f .venv/bin/activate ]; then . .venv/bin/activate; fi  # README's set-up
 # without the requirements every run below would fail the same way: say so once and stop
 python -c "import repro.cli" 2>/dev/null || {
     echo "cpu_paper_study.sh: cannot import repro (install README's requirements into .venv first)" >&2; exit 1; }
+dry_run=()
+if [ "${1:-}" = --dry-run ]; then dry_run=(--dry-run); elif [ $# -gt 0 ]; then
+    echo "cpu_paper_study.sh: unknown argument $1 (the only one is --dry-run)" >&2; exit 2; fi
 runs_dir=${STUDY_RUNS_DIR:-runs/repro}
 random_data=$(python -c "from repro.registry import PAPER_RANDOM; print(PAPER_RANDOM)")
+write_random=(python -m common.datasets --env-id hopper-random-v2 --n-steps 20000 --seed 100 --out "$random_data")
 if [ ! -f "$random_data" ]; then  # the command registry.PAPER_RANDOM gives; deterministic (its seed)
-    python -m common.datasets --env-id hopper-random-v2 --n-steps 20000 --seed 100 --out "$random_data" || exit 1
+    if [ ${#dry_run[@]} -gt 0 ]; then echo "${write_random[*]}"; else "${write_random[@]}" || exit 1; fi
 fi
 # a failed run stops only the runs that start from it (the runner says which); the rest of the study goes on
-run() { python -m repro run "$@" --scale cpu-paper --max-parallel 2 --runs-dir "$runs_dir"; }
+run() { python -m repro run "$@" --scale cpu-paper --max-parallel 2 --runs-dir "$runs_dir" "${dry_run[@]}"; }
 run study-paper --methods dt  # the two shared DTs, side by side
 for data in hopper-medium-v2 hopper-random-v2; do
     for seeds in 1 2 3; do
@@ -36,6 +41,7 @@ for data in hopper-medium-v2 hopper-random-v2; do
     done
 done
 run study-paper  # README's DT and GRPO-DT from it
+if [ ${#dry_run[@]} -gt 0 ]; then exit 0; fi  # the reports write docs/
 report() { python -m repro report "$@" --scale cpu-paper --runs-dir "$runs_dir" --out docs/results; }
 report study-paper --embed docs/results.md README.md
 report study-paper-ablation --embed docs/results.md

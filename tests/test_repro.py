@@ -911,3 +911,39 @@ def test_a_pretraining_alone_killed_inside_its_pretraining_is_not_finished(tmp_p
         run_dir.mkdir()
         torch.save({"iteration": 0, "n_updates": 5000, "args": args, **extra}, run_dir / "checkpoint.pt")
         assert checkpoint_progress(str(run_dir)) == {"finished": finished, "iteration": 0, "updates": 0}
+
+
+def test_cpu_paper_study_script_runs_every_run_in_its_order_and_its_dry_run_writes_nothing(tmp_path):
+    runs_dir, data_dir = tmp_path / "study-runs", tmp_path / "study-data"
+    env = {**os.environ, "STUDY_RUNS_DIR": str(runs_dir), "PUREDT_STUDY_DATA": str(data_dir),
+           "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}  # fmt: skip
+    script = os.path.join(REPO, "repro", "cpu_paper_study.sh")
+    out = subprocess.run(["bash", script, "--dry-run"], env=env, capture_output=True, text=True, check=True).stdout
+    lines = out.splitlines()
+    # the random stand-in is missing: the script would write it first, where PUREDT_STUDY_DATA says
+    stand_in = os.path.join(str(data_dir), os.path.basename(registry.PAPER_RANDOM))
+    assert lines[0].startswith("python -m common.datasets --env-id hopper-random-v2 --n-steps 20000 --seed 100")
+    assert lines[0].endswith("--out " + stand_in)
+    order = []  # each run's first appearance (every call lists the shared runs it starts from again)
+    for line in lines:
+        if line.startswith("python ") and "--run-dir" in line:
+            argv = shlex.split(line)
+            run_dir = argv[argv.index("--run-dir") + 1]
+            if run_dir not in order:
+                order.append(run_dir)
+    planned = [r for a in ("study-paper", "study-paper-ablation") for r in build_plan(
+        a, "cpu-paper", runs_dir=str(runs_dir), check_tree=False).runs]  # fmt: skip
+    assert sorted(order) == sorted({r.run_dir for r in planned})  # every run of both artefacts, under STUDY_RUNS_DIR
+    key = {r.run_dir: (r.dataset, r.method, r.seed) for r in planned}
+    runs = [key[d] for d in order]
+    assert {m for _, m, _ in runs[:2]} == {"dt"}  # the two shared DTs first
+    first_random = min(i for i, (d, m, _) in enumerate(runs) if d == "hopper-random-v2" and m != "dt")
+    last_sac = max(i for i, (d, _, _) in enumerate(runs) if d == "hopper-medium-v2")
+    assert last_sac < first_random  # the SAC data before the stand-in
+    sac = [(m, s) for d, m, s in runs if d == "hopper-medium-v2" and m != "dt"]
+    assert sorted(sac[:3]) == [("grpo_dt", 101), ("ppo_dt", 101), ("q_grpo_dt", 101)]  # the paper's methods first
+    seeds = [s for m, s in sac if m != "odt_td3_pretraining"]
+    assert seeds == sorted(seeds)  # one seed of everything before the next
+    assert not runs_dir.exists() and not data_dir.exists()  # a dry run starts and writes nothing
+    bad = subprocess.run(["bash", script, "--now"], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--now" in bad.stderr
