@@ -88,6 +88,9 @@ class ReportArgs:
     embed: tuple[str, ...] = ()
     """markdown files whose `<!-- repro:<artefact>:<table|summary|diagnostics> -->` ... `<!-- /repro -->` blocks get
     this report's tables (docs/results.md and README.md carry the study's)"""
+    copy_logs: Optional[str] = None
+    """also copy the runs' logs (metrics.jsonl, config.json, repro.json; no checkpoint) to <copy-logs>/<scale>/<run>/,
+    from which `report --runs-dir <copy-logs>` makes the same tables (docs/results/runs holds the study's)"""
 
 
 @dataclass
@@ -162,8 +165,15 @@ def cmd_report(args: ReportArgs) -> int:
     plan = build_plan(args.artefact, args.scale, args.datasets, args.methods, args.seeds, args.runs_dir,
                       check_tree=False)  # fmt: skip
     out = args.out or os.path.join(args.runs_dir, args.scale, "report")
+    if args.copy_logs is not None and os.path.abspath(args.copy_logs) == os.path.abspath(args.runs_dir):
+        raise PlanError(f"--copy-logs {args.copy_logs} is where the runs are (--runs-dir): nothing to copy")
     for path in write_report(plan, out, args.embed):
         print(f"wrote {path}")
+    if args.copy_logs is not None:
+        from repro.report import copy_run_logs
+
+        copied = copy_run_logs(plan, args.copy_logs)
+        print(f"copied {len(copied)} log files to {os.path.join(args.copy_logs, args.scale)}")
     return 0
 
 

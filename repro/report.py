@@ -22,6 +22,7 @@ import json
 import math
 import os
 import re
+import shutil
 import sys
 from collections import Counter
 from typing import Optional, Sequence
@@ -629,3 +630,27 @@ def plot_run_dirs(run_dirs, out: str, metric: str = METRIC, title: str = "") -> 
     datasets = sorted({label.split("__")[0] for label in groups})
     series = [(label, {label.split("__")[0]: runs}) for label, runs in groups.items()]
     curves_figure(title or ", ".join(datasets), datasets, series, out, metric=metric)
+
+
+# a run's logs: what the report reads of a finished run (its checkpoint's counters are in repro.json)
+RUN_LOGS = ("metrics.jsonl", "config.json", "repro.json")
+
+
+def copy_run_logs(plan: Plan, dest: str) -> list[str]:
+    """Copy the logs (RUN_LOGS, never a checkpoint) of each of the plan's runs that has any to
+    <dest>/<scale>/<run>/; returns the paths written. `report --runs-dir <dest>` then makes the same tables from
+    them alone: the study's logs fit in git (kilobytes a run), its checkpoints (7 MB a run) do not. An unfinished
+    run's copy has no checkpoint to say how far it got: the report counts its logged iterations instead."""
+    pairs = [(run.run_dir, os.path.join(dest, plan.scale_name, run.key)) for run in plan.runs
+             if os.path.exists(os.path.join(run.run_dir, "metrics.jsonl"))]  # fmt: skip
+    same = [src for src, to in pairs if os.path.abspath(src) == os.path.abspath(to)]
+    if same:
+        raise PlanError(f"--copy-logs {dest} is where the runs are (--runs-dir): nothing to copy")
+    written = []
+    for src, to in pairs:
+        os.makedirs(to, exist_ok=True)
+        for name in RUN_LOGS:
+            if os.path.exists(os.path.join(src, name)):
+                shutil.copyfile(os.path.join(src, name), os.path.join(to, name))
+                written.append(os.path.join(to, name))
+    return written

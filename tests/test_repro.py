@@ -9,6 +9,7 @@ import dataclasses
 import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -33,7 +34,7 @@ from repro.plan import (
     parse_flags,
     script_fields,
 )
-from repro.report import portable, seed_band, write_report
+from repro.report import copy_run_logs, portable, seed_band, write_report
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
@@ -947,3 +948,28 @@ def test_cpu_paper_study_script_runs_every_run_in_its_order_and_its_dry_run_writ
     assert not runs_dir.exists() and not data_dir.exists()  # a dry run starts and writes nothing
     bad = subprocess.run(["bash", script, "--now"], env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--now" in bad.stderr
+
+
+def test_report_makes_the_same_tables_from_the_copied_logs_alone(tmp_path, capsys):
+    """`report --copy-logs`: the runs' logs without their checkpoints are enough to make the report again (the
+    study's logs are kept in git that way; a lost run directory loses no table)."""
+    runs_dir, logs = str(tmp_path / "runs"), str(tmp_path / "logs")
+    plan = build_plan("results", "paper", ["hopper-random-v2"], ["grpo_dt", "ppo_dt"], 2, runs_dir, check_tree=False)
+    for k, run in enumerate(plan.runs):
+        fake_run(run, [2.0 + k, 30.0, 20.0 * k, 40.0, 60.0 - k], env_step=100 * (k + 1), updates=8 * (k + 1),
+                 wall_s=60.0 * (k + 1), commits=["fb2fb28aaaaa"])  # fmt: skip
+        open(os.path.join(run.run_dir, "checkpoint.pt"), "wb").write(b"not a log")
+    (first,) = write_report(plan, str(tmp_path / "out1"))
+    copied = copy_run_logs(plan, logs)
+    assert len(copied) == 3 * len(plan.runs) and not [p for p in copied if p.endswith(".pt")]
+    shutil.rmtree(runs_dir)  # the run directories are gone: the copies alone
+    again = build_plan("results", "paper", ["hopper-random-v2"], ["grpo_dt", "ppo_dt"], 2, logs, check_tree=False)
+    (second,) = write_report(again, str(tmp_path / "out2"))
+    assert open(first).read() == open(second).read() and "| GRPO-DT |" in open(first).read()
+    # copying the runs onto themselves is one line and exit 2, before anything is written
+    argv = ["report", "results", "--scale", "paper", "--datasets", "hopper-random-v2", "--runs-dir", logs,
+            "--copy-logs", logs, "--out", str(tmp_path / "out3")]  # fmt: skip
+    from repro import cli
+
+    assert cli.main(argv) == 2 and not os.path.exists(tmp_path / "out3")
+    assert capsys.readouterr().err.count("\n") == 1
