@@ -271,16 +271,20 @@ def validate_args(args: Args) -> None:
         raise UserError(problem)
 
 
+def named_dataset_file(dataset_source: Optional[str]) -> Optional[str]:
+    """The file a checkpoint's dataset_source names (``generated:<path> (...)`` and the like), or None."""
+    for prefix in ("d4rl-hdf5:", "d4rl-cache:", "generated:"):
+        if (dataset_source or "").startswith(prefix):
+            return dataset_source[len(prefix) :].split(" (")[0]
+    return None
+
+
 def offline_dataset_path(dataset_path: Optional[str], dataset_source: Optional[str]) -> Optional[str]:
     """The offline data's file: --dataset-path, else the file the checkpoint was pretrained on, if it names one."""
     if dataset_path is not None:
         return dataset_path
-    for prefix in ("d4rl-hdf5:", "d4rl-cache:", "generated:"):
-        if (dataset_source or "").startswith(prefix):
-            path = dataset_source[len(prefix) :].split(" (")[0]
-            if os.path.isfile(path):
-                return path
-    return None
+    path = named_dataset_file(dataset_source)
+    return path if path is not None and os.path.isfile(path) else None
 
 
 # ALGO LOGIC: what trains: the policy and pi_ref (GRPO), the twin critic and TD3's Polyak copies, their optimisers
@@ -881,6 +885,10 @@ if __name__ == "__main__":
     write_config(args)  # the resolved configuration, logged, with the script that runs it (a resume checks it)
     print(f"pretrained checkpoint: {ckpt_file} (dataset source: {pre.get('dataset_source')})")
     print(f"offline data for the critic: {offline_source}")
+    if args.dataset_path is None and (named := named_dataset_file(pre_source)) and not os.path.isfile(named):
+        # the same command reads other data where the pretraining's file is gone: say so (--dataset-path fixes it)
+        print(f"note: the checkpoint was pretrained on {named}, which is not on this machine; the critic reads the "
+              "data above instead (--dataset-path names the file)")  # fmt: skip
 
     # the critic's FIFO of transitions, in trajectories, seeded with the best offline ones (ODT+TD3's replay)
     records = offline_records(offline, state_mean, state_std, args.rtg_scale, spec.family)

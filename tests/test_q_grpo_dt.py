@@ -537,6 +537,23 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
     same_values({k: v for k, v in ck[0].items() if k != "args"}, {k: v for k, v in ck[1].items() if k != "args"})
 
 
+def test_a_checkpoint_whose_pretraining_file_is_gone_is_said_and_the_critic_reads_the_stand_in(tiny_checkpoint,
+                                                                                               tmp_path):  # fmt: skip
+    """The critic reads the file the checkpoint was pretrained on; where that file is gone the same command reads
+    other data, so the run says so (the reference runs once passed only where a recording's /tmp still held it)."""
+    ckpt = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)
+    gone = tmp_path / "gone" / "hopper-random-v2_uniform-random_20000steps_seed1.hdf5"
+    ckpt["dataset_source"] = f"generated:{gone} (uniform-random policy, 20000 steps, seed 1)"
+    moved = tmp_path / "moved.pt"
+    torch.save(ckpt, moved)
+    _, stdout = run_q_grpo(["--pretrained-path", str(moved), "--iterations", "1"], tmp_path / "run")
+    source = next(line for line in stdout.splitlines() if line.startswith("offline data for the critic: "))
+    assert source.startswith("offline data for the critic: generated:") and str(gone) not in source
+    assert f"note: the checkpoint was pretrained on {gone}, which is not on this machine" in stdout
+    _, stdout = run_q_grpo(["--pretrained-path", tiny_checkpoint, "--iterations", "1"], tmp_path / "named")
+    assert "note: the checkpoint" not in stdout  # it names no file: nothing to say
+
+
 def test_the_copied_grpo_table_is_grpo_dts():
     import grpo_dt
 

@@ -25,6 +25,9 @@ import subprocess
 import sys
 
 import pytest
+import torch
+
+from common.datasets import generate_dataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "tests", "data")
@@ -54,6 +57,13 @@ PRETRAIN = ["--env-id", "hopper-random-v2", "--hidden-size", "16", "--n-layer", 
             "--log-every", "5", "--warmup-steps", "5", "--num-updates", "20", "--no-cuda"]  # fmt: skip
 PINNED = {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default", "OMP_NUM_THREADS": "2"}
 """The same kernels on every x86 CPU (see the module docstring); the references were recorded with these."""
+# The tiny checkpoint was pretrained on generated hopper-random data (20000 steps, seed 1) and names that file;
+# q_grpo_dt.py's critic reads the file a checkpoint names when it exists (offline_dataset_path), else generates
+# --generated-steps. The file existed where the reference was recorded, so the run gets it here explicitly (written
+# into the test's own folder): without it the critic read 2000 other steps, and the test passed only on a machine
+# that still held the recording's /tmp.
+CHECKPOINT_DATA = ("hopper-random-v2", 20000, 1)
+READS_CHECKPOINT_DATA = {"q_grpo_dt_reference_metrics.jsonl"}
 RUNS = {  # reference file -> (script, flags, starts from the tiny pretrained checkpoint)
     "grpo_dt_reference_metrics.jsonl": ("grpo_dt.py", GRPO, True),
     # context 3 (left-padded windows, shifting) and the environments in 2 worker processes
@@ -90,9 +100,14 @@ def runs(tmp_path_factory):
     ckpt = str(tmp / CHECKPOINT)
     shutil.copy(os.path.join(DATA, CHECKPOINT), ckpt)
     env = {**os.environ, **PINNED, "PUREDT_CACHE_DIR": str(tmp / "cache")}
+    named = torch.load(ckpt, map_location="cpu", weights_only=False)["dataset_source"]
+    assert "{}_uniform-random_{}steps_seed{}.hdf5".format(*CHECKPOINT_DATA) in named  # the file it names is this one
+    data = str(tmp / "checkpoint_data.hdf5")
+    generate_dataset(CHECKPOINT_DATA[0], data, *CHECKPOINT_DATA[1:], progress=False)
     procs = {}  # 10 small runs on 2 cores: about a minute
     for name, (script, flags, pretrained) in RUNS.items():
         start = ["--pretrained-path", ckpt] if pretrained else []
+        start += ["--dataset-path", data] if name in READS_CHECKPOINT_DATA else []
         cmd = [sys.executable, os.path.join(ROOT, script), *flags, *start, "--run-dir", str(tmp / name)]
         procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                                        env=env)  # fmt: skip
