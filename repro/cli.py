@@ -90,7 +90,7 @@ class ReportArgs:
     this report's tables (docs/results.md and README.md carry the study's)"""
     copy_logs: Optional[str] = None
     """also copy the runs' logs (metrics.jsonl, config.json, repro.json; no checkpoint) to <copy-logs>/<scale>/<run>/,
-    from which `report --runs-dir <copy-logs>` makes the same tables (docs/results/runs holds the study's)"""
+    from which `report --runs-dir <copy-logs>` makes the same tables (docs/results/logs holds the study's)"""
 
 
 @dataclass

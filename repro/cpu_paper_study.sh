@@ -42,6 +42,6 @@ for data in hopper-medium-v2 hopper-random-v2; do
 done
 run study-paper  # README's DT and GRPO-DT from it
 if [ ${#dry_run[@]} -gt 0 ]; then exit 0; fi  # the reports write docs/
-report() { python -m repro report "$@" --scale cpu-paper --runs-dir "$runs_dir" --out docs/results --copy-logs docs/results/runs; }
+report() { python -m repro report "$@" --scale cpu-paper --runs-dir "$runs_dir" --out docs/results --copy-logs docs/results/logs; }
 report study-paper --embed docs/results.md README.md
 report study-paper-ablation --embed docs/results.md
