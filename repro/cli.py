@@ -91,6 +91,10 @@ class ReportArgs:
     copy_logs: Optional[str] = None
     """also copy the runs' logs (metrics.jsonl, config.json, repro.json; no checkpoint) to <copy-logs>/<scale>/<run>/,
     from which `report --runs-dir <copy-logs>` makes the same tables (docs/results/logs holds the study's)"""
+    copy_checkpoints: bool = False
+    """with --copy-logs: also keep there the checkpoints the study needs to go on (unfinished runs', and the
+    pretrained DTs unfinished runs start from), removing those no longer needed; copying <copy-logs>/<scale> back
+    into an empty --runs-dir then resumes the study (how it spans sessions on machines that keep only git's files)"""
 
 
 @dataclass
@@ -165,6 +169,8 @@ def cmd_report(args: ReportArgs) -> int:
     plan = build_plan(args.artefact, args.scale, args.datasets, args.methods, args.seeds, args.runs_dir,
                       check_tree=False)  # fmt: skip
     out = args.out or os.path.join(args.runs_dir, args.scale, "report")
+    if args.copy_checkpoints and args.copy_logs is None:
+        raise PlanError("--copy-checkpoints needs --copy-logs DIR (where to keep them)")
     if args.copy_logs is not None and os.path.abspath(args.copy_logs) == os.path.abspath(args.runs_dir):
         raise PlanError(f"--copy-logs {args.copy_logs} is where the runs are (--runs-dir): nothing to copy")
     for path in write_report(plan, out, args.embed):
@@ -172,8 +178,10 @@ def cmd_report(args: ReportArgs) -> int:
     if args.copy_logs is not None:
         from repro.report import copy_run_logs
 
-        copied = copy_run_logs(plan, args.copy_logs)
-        print(f"copied {len(copied)} log files to {os.path.join(args.copy_logs, args.scale)}")
+        copied = copy_run_logs(plan, args.copy_logs, args.copy_checkpoints)
+        n_pt = sum(p.endswith(".pt") for p in copied)
+        print(f"copied {len(copied) - n_pt} log files" + f" and {n_pt} checkpoints" * args.copy_checkpoints
+              + f" to {os.path.join(args.copy_logs, args.scale)}")  # fmt: skip
     return 0
 
 

@@ -634,23 +634,57 @@ def plot_run_dirs(run_dirs, out: str, metric: str = METRIC, title: str = "") -> 
 
 # a run's logs: what the report reads of a finished run (its checkpoint's counters are in repro.json)
 RUN_LOGS = ("metrics.jsonl", "config.json", "repro.json")
+CHECKPOINT = "checkpoint.pt"
 
 
-def copy_run_logs(plan: Plan, dest: str) -> list[str]:
-    """Copy the logs (RUN_LOGS, never a checkpoint) of each of the plan's runs that has any to
-    <dest>/<scale>/<run>/; returns the paths written. `report --runs-dir <dest>` then makes the same tables from
-    them alone: the study's logs fit in git (kilobytes a run), its checkpoints (7 MB a run) do not. An unfinished
-    run's copy has no checkpoint to say how far it got: the report counts its logged iterations instead."""
-    pairs = [(run.run_dir, os.path.join(dest, plan.scale_name, run.key)) for run in plan.runs
+def carried_checkpoints(plan: Plan) -> set[str]:
+    """Keys of the plan's runs whose checkpoint the study needs to go on: each unfinished run that has one (it
+    resumes from it), and each finished run that an unfinished run of the plan starts from (its pretrained DT)."""
+    finished = {run.key: bool((read_marker(run.run_dir) or {}).get("finished")) for run in plan.runs}
+    unfinished = [run for run in plan.runs if not finished[run.key]]
+    needed = {run.key for run in unfinished if os.path.exists(os.path.join(run.run_dir, CHECKPOINT))}
+    needed |= {run.after for run in unfinished if run.after is not None and finished.get(run.after)}
+    return needed
+
+
+def _copy_whole_lines(src: str, dest: str) -> None:
+    """Copy a jsonl file up to its last newline: a run appending a row while it is copied leaves no half row."""
+    with open(src, "rb") as f:
+        data = f.read()
+    with open(dest + ".tmp", "wb") as f:
+        f.write(data[: data.rfind(b"\n") + 1])
+    os.replace(dest + ".tmp", dest)
+
+
+def copy_run_logs(plan: Plan, dest: str, checkpoints: bool = False) -> list[str]:
+    """Copy the logs (RUN_LOGS) of each of the plan's runs that has any to <dest>/<scale>/<run>/; returns the
+    paths written. `report --runs-dir <dest>` then makes the same tables from them alone: the study's logs fit in
+    git (kilobytes a run). An unfinished run's copy without a checkpoint has nothing to say how far it got: the
+    report counts its logged iterations instead.
+
+    With ``checkpoints``, <dest> also holds exactly the checkpoints the study needs to go on
+    (``carried_checkpoints``; 7 MB each at the cpu-paper scale): copied when needed, removed from <dest> once no
+    longer needed, so that copying <dest>/<scale> back into an empty runs folder resumes the study where it was.
+    That is how a study spans sessions on machines that keep only what git holds (docs/results.md, "Running it")."""
+    pairs = [(run, os.path.join(dest, plan.scale_name, run.key)) for run in plan.runs
              if os.path.exists(os.path.join(run.run_dir, "metrics.jsonl"))]  # fmt: skip
-    same = [src for src, to in pairs if os.path.abspath(src) == os.path.abspath(to)]
-    if same:
+    if any(os.path.abspath(run.run_dir) == os.path.abspath(to) for run, to in pairs):
         raise PlanError(f"--copy-logs {dest} is where the runs are (--runs-dir): nothing to copy")
+    carried = carried_checkpoints(plan) if checkpoints else set()
     written = []
-    for src, to in pairs:
+    for run, to in pairs:
         os.makedirs(to, exist_ok=True)
-        for name in RUN_LOGS:
-            if os.path.exists(os.path.join(src, name)):
-                shutil.copyfile(os.path.join(src, name), os.path.join(to, name))
-                written.append(os.path.join(to, name))
+        names = [*RUN_LOGS, CHECKPOINT] if run.key in carried else RUN_LOGS
+        for name in names:
+            src = os.path.join(run.run_dir, name)
+            if not os.path.exists(src):
+                continue
+            if name == "metrics.jsonl":
+                _copy_whole_lines(src, os.path.join(to, name))
+            else:  # a checkpoint is written atomically (save_checkpoint): the copy is one whole file
+                shutil.copyfile(src, os.path.join(to, name) + ".tmp")
+                os.replace(os.path.join(to, name) + ".tmp", os.path.join(to, name))
+            written.append(os.path.join(to, name))
+        if checkpoints and run.key not in carried and os.path.exists(os.path.join(to, CHECKPOINT)):
+            os.remove(os.path.join(to, CHECKPOINT))  # carried before, not needed now: out of the tree
     return written

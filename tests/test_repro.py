@@ -6,6 +6,7 @@ hopper-random data), registered here the way repro/registry.py registers ``paper
 
 import csv
 import dataclasses
+import glob
 import json
 import os
 import shlex
@@ -365,14 +366,15 @@ def test_local_launcher_runs_a_grid_skips_it_again_and_reports_a_failure(tiny):
     assert again["hopper-medium-v2__dt-tiny__1"].status == "failed"  # failed runs are tried again
 
 
-def test_a_run_killed_in_the_middle_resumes(tiny):
+def run_tiny8_and_kill(tiny, runs_dir):
+    """Start `repro run` on the tiny8 plan (a DT, then GRPO-DT for 8 iterations) and kill the runner and its script
+    once GRPO-DT has saved iteration 2 or later, as a lost node or Ctrl-C would; returns GRPO-DT's Run."""
     driver = tiny / "driver.py"
     driver.write_text(
         "import sys\nsys.path.insert(0, sys.argv[1])\nimport tests.test_repro as t, repro.registry as r\n"
         "r.SCALES['tiny8'] = t.TINY8\nr.ARTEFACTS['tiny'] = t.TINY_ART\n"
         "from repro.cli import main\nsys.exit(main(sys.argv[2:]))\n"
     )
-    runs_dir = str(tiny / "runs")
     plan = build_plan("tiny", "tiny8", ["hopper-random-v2"], runs_dir=runs_dir)
     grpo = next(r for r in plan.runs if r.method == "grpo_dt")
     flags = ["--datasets", "hopper-random-v2", "--scale", "tiny8", "--runs-dir", runs_dir]
@@ -382,8 +384,13 @@ def test_a_run_killed_in_the_middle_resumes(tiny):
     deadline = time.time() + 240
     while time.time() < deadline and not (os.path.exists(ckpt) and last_row(grpo.run_dir)["iteration"] >= 2):
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)  # the runner and its script, as a lost node or Ctrl-C would
+    os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+    return grpo
+
+
+def test_a_run_killed_in_the_middle_resumes(tiny):
+    grpo = run_tiny8_and_kill(tiny, str(tiny / "runs"))
     killed_at = last_row(grpo.run_dir)["iteration"]
     assert 2 <= killed_at < 8
     result = execute_run(grpo)
@@ -950,6 +957,37 @@ def test_cpu_paper_study_script_runs_every_run_in_its_order_and_its_dry_run_writ
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--now" in bad.stderr
 
 
+def test_copied_logs_and_checkpoints_resume_the_study_in_an_empty_runs_folder(tiny):
+    """`report --copy-logs DIR --copy-checkpoints`: on a machine that keeps only git's files between sessions, DIR
+    alone (copied back into an empty runs folder) resumes an interrupted study: the unfinished GRPO-DT run goes on
+    from its checkpoint, its finished DT is not trained again, and DIR keeps no checkpoint once none is needed."""
+    runs_dir, keep = str(tiny / "runs"), str(tiny / "kept")
+    grpo = run_tiny8_and_kill(tiny, runs_dir)
+    plan = build_plan("tiny", "tiny8", ["hopper-random-v2"], runs_dir=runs_dir)
+    dt = next(r for r in plan.runs if r.method == "dt")
+    assert grpo.after == dt.key and read_marker(dt.run_dir)["finished"] and not read_marker(grpo.run_dir)["finished"]
+    saved_at = torch.load(os.path.join(grpo.run_dir, "checkpoint.pt"), weights_only=False)["iteration"]
+    with open(os.path.join(grpo.run_dir, "metrics.jsonl"), "a") as f:
+        f.write('{"iteration": 99, "half a ro')  # the script was appending a row when the copy was made
+    copied = copy_run_logs(plan, keep, checkpoints=True)
+    kept = {os.path.basename(os.path.dirname(p)) for p in copied if p.endswith("checkpoint.pt")}
+    assert kept == {dt.key, grpo.key}  # the unfinished run's, and the DT it starts from
+    assert open(os.path.join(keep, "tiny8", grpo.key, "metrics.jsonl")).read().endswith("}\n")  # whole rows only
+    shutil.rmtree(runs_dir)  # the next session's machine: only what git kept
+    shutil.copytree(os.path.join(keep, "tiny8"), os.path.join(runs_dir, "tiny8"))
+    results = {r.key: r for r in launch(plan.runs, LaunchOptions(max_parallel=1), out=open(os.devnull, "w"))}
+    assert results[dt.key].status == "skipped" and results[grpo.key].status == "done" and results[grpo.key].resumed
+    assert "resumed from" in open(results[grpo.key].log).read()
+    assert not os.path.exists(os.path.join(dt.run_dir, "repro.log"))  # the DT never started again: no log at all
+    with open(os.path.join(grpo.run_dir, "metrics.jsonl")) as f:
+        iterations = [json.loads(line)["iteration"] for line in f]
+    assert iterations == list(range(9)) and saved_at >= 2  # from the carried checkpoint on, each iteration once
+    # the study finished: the next copy carries no checkpoint, and drops the ones carried before
+    copy_run_logs(plan, keep, checkpoints=True)
+    assert not [p for p in glob.glob(os.path.join(keep, "**", "*.pt"), recursive=True)]
+    assert os.path.exists(os.path.join(keep, "tiny8", grpo.key, "metrics.jsonl"))
+
+
 def test_report_makes_the_same_tables_from_the_copied_logs_alone(tmp_path, capsys):
     """`report --copy-logs`: the runs' logs without their checkpoints are enough to make the report again (the
     study's logs are kept in git that way; a lost run directory loses no table)."""
@@ -973,3 +1011,8 @@ def test_report_makes_the_same_tables_from_the_copied_logs_alone(tmp_path, capsy
 
     assert cli.main(argv) == 2 and not os.path.exists(tmp_path / "out3")
     assert capsys.readouterr().err.count("\n") == 1
+    # --copy-checkpoints without --copy-logs has nowhere to keep them: one line and exit 2, nothing written
+    argv = ["report", "results", "--scale", "paper", "--runs-dir", logs, "--copy-checkpoints",
+            "--out", str(tmp_path / "out4")]  # fmt: skip
+    assert cli.main(argv) == 2 and not os.path.exists(tmp_path / "out4")
+    assert "--copy-checkpoints needs --copy-logs" in capsys.readouterr().err
