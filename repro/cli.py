@@ -93,8 +93,8 @@ class ReportArgs:
     from which `report --runs-dir <copy-logs>` makes the same tables (docs/results/logs holds the study's)"""
     copy_checkpoints: bool = False
     """with --copy-logs: also keep there the checkpoints the study needs to go on (unfinished runs', and the
-    pretrained DTs unfinished runs start from), removing those no longer needed; copying <copy-logs>/<scale> back
-    into an empty --runs-dir then resumes the study (how it spans sessions on machines that keep only git's files)"""
+    pretrained DTs runs start from), removing a finetuning run's once it has finished; copying <copy-logs>/<scale>
+    back into an empty --runs-dir then resumes the study (how it spans sessions on machines that keep only git's)"""
 
 
 @dataclass

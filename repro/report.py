@@ -638,13 +638,14 @@ CHECKPOINT = "checkpoint.pt"
 
 
 def carried_checkpoints(plan: Plan) -> set[str]:
-    """Keys of the plan's runs whose checkpoint the study needs to go on: each unfinished run that has one (it
-    resumes from it), and each finished run that an unfinished run of the plan starts from (its pretrained DT)."""
+    """Keys of the plan's runs whose checkpoint the study needs to go on: each unfinished run's (it resumes from
+    it) and each pretraining's, i.e. each run that another run of the plan starts from (the shared DTs, ODT+TD3's
+    pretraining, README's DT), kept even once all the plan's runs from it have finished: another artefact's runs at
+    the same scale may start from it too (the ablations from the shared DT), and it is the study's starting point
+    for anyone who reruns a finetuning run."""
     finished = {run.key: bool((read_marker(run.run_dir) or {}).get("finished")) for run in plan.runs}
-    unfinished = [run for run in plan.runs if not finished[run.key]]
-    needed = {run.key for run in unfinished if os.path.exists(os.path.join(run.run_dir, CHECKPOINT))}
-    needed |= {run.after for run in unfinished if run.after is not None and finished.get(run.after)}
-    return needed
+    needed = {run.key for run in plan.runs if not finished[run.key]} | {run.after for run in plan.runs if run.after}
+    return {run.key for run in plan.runs if run.key in needed and os.path.exists(os.path.join(run.run_dir, CHECKPOINT))}
 
 
 def _copy_whole_lines(src: str, dest: str) -> None:
@@ -662,10 +663,10 @@ def copy_run_logs(plan: Plan, dest: str, checkpoints: bool = False) -> list[str]
     git (kilobytes a run). An unfinished run's copy without a checkpoint has nothing to say how far it got: the
     report counts its logged iterations instead.
 
-    With ``checkpoints``, <dest> also holds exactly the checkpoints the study needs to go on
-    (``carried_checkpoints``; 7 MB each at the cpu-paper scale): copied when needed, removed from <dest> once no
-    longer needed, so that copying <dest>/<scale> back into an empty runs folder resumes the study where it was.
-    That is how a study spans sessions on machines that keep only what git holds (docs/results.md, "Running it")."""
+    With ``checkpoints``, <dest> also holds the checkpoints the study needs to go on (``carried_checkpoints``;
+    7 MB each at the cpu-paper scale), and a finetuning run's is removed from <dest> once the run has finished, so
+    that copying <dest>/<scale> back into an empty runs folder resumes the study where it was. That is how a study
+    spans sessions on machines that keep only what git holds (docs/results.md, after the study's commands)."""
     pairs = [(run, os.path.join(dest, plan.scale_name, run.key)) for run in plan.runs
              if os.path.exists(os.path.join(run.run_dir, "metrics.jsonl"))]  # fmt: skip
     if any(os.path.abspath(run.run_dir) == os.path.abspath(to) for run, to in pairs):

@@ -960,7 +960,8 @@ def test_cpu_paper_study_script_runs_every_run_in_its_order_and_its_dry_run_writ
 def test_copied_logs_and_checkpoints_resume_the_study_in_an_empty_runs_folder(tiny):
     """`report --copy-logs DIR --copy-checkpoints`: on a machine that keeps only git's files between sessions, DIR
     alone (copied back into an empty runs folder) resumes an interrupted study: the unfinished GRPO-DT run goes on
-    from its checkpoint, its finished DT is not trained again, and DIR keeps no checkpoint once none is needed."""
+    from its checkpoint, its finished DT is not trained again, and DIR drops GRPO-DT's checkpoint once it has
+    finished (the DT's stays: other runs start from it)."""
     runs_dir, keep = str(tiny / "runs"), str(tiny / "kept")
     grpo = run_tiny8_and_kill(tiny, runs_dir)
     plan = build_plan("tiny", "tiny8", ["hopper-random-v2"], runs_dir=runs_dir)
@@ -982,9 +983,10 @@ def test_copied_logs_and_checkpoints_resume_the_study_in_an_empty_runs_folder(ti
     with open(os.path.join(grpo.run_dir, "metrics.jsonl")) as f:
         iterations = [json.loads(line)["iteration"] for line in f]
     assert iterations == list(range(9)) and saved_at >= 2  # from the carried checkpoint on, each iteration once
-    # the study finished: the next copy carries no checkpoint, and drops the ones carried before
+    # the study finished: the next copy drops the finetuning run's checkpoint, and keeps the DT it started from
     copy_run_logs(plan, keep, checkpoints=True)
-    assert not [p for p in glob.glob(os.path.join(keep, "**", "*.pt"), recursive=True)]
+    left = glob.glob(os.path.join(keep, "**", "*.pt"), recursive=True)
+    assert left == [os.path.join(keep, "tiny8", dt.key, "checkpoint.pt")]
     assert os.path.exists(os.path.join(keep, "tiny8", grpo.key, "metrics.jsonl"))
 
 
