@@ -184,7 +184,10 @@ def make_env(name: str, render_mode: Optional[str] = None) -> gym.Env:
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
         if spec.domain == "mujoco":
-            kwargs.update(width=240, height=240)
+            # the model's own "track" camera (mode trackcom: it follows the body's centre of mass). Without a camera
+            # named, gymnasium 1.4 renders from MuJoCo's free camera, which stays where the episode started: a
+            # hopper that hops leaves the picture after about 2 m (200 steps of a good policy).
+            kwargs.update(width=240, height=240, camera_name="track")
     with warnings.catch_warnings():
         # AntMaze_UMaze-v4 is the version Minari's D4RL antmaze data was recorded on; gymnasium
         # warns that v5 exists.

@@ -13,6 +13,7 @@ from helpers import ROOT
 
 import grpo_dt
 from common.checkpoint import load_checkpoint, save_checkpoint
+from common.envs import make_env
 from common.model import DecisionTransformer, DTConfig
 from common.video import FRAME_SKIP, LABEL_HEIGHT, record_episode, side_by_side
 from common.video import Args as VideoArgs
@@ -97,3 +98,25 @@ def test_side_by_side_gif_of_two_checkpoints_shows_their_evaluation_episodes(tmp
                              text=True)  # fmt: skip
     assert refused.returncode != 0 and refused.stderr.strip() == "error: --labels: 1 labels for 2 checkpoints"
     assert not (tmp_path / "no.gif").exists()
+
+
+def hopper_pixels(frame: np.ndarray) -> int:
+    """How many pixels show the hopper's brown body (the floor is grey-green and white, the sky blue-grey)."""
+    r, g, b = (frame[..., i].astype(int) for i in range(3))
+    return int(((r > g + 15) & (g > b + 5)).sum())
+
+
+def test_the_camera_follows_the_hopper_that_moved_away(monkeypatch):
+    """A policy that hops forward stays in the picture: the same body 10 m further on fills about as many pixels
+    as at the start. (gymnasium's default free camera stays at the start, and the body leaves it after 2 m.)"""
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # as common.video renders
+    env = make_env("hopper-medium-v2", render_mode="rgb_array")
+    env.reset(seed=0)
+    at_start = hopper_pixels(env.render())
+    sim = env.unwrapped
+    qpos = sim.data.qpos.copy()
+    qpos[0] += 10.0  # the root's x: the whole body 10 m forward, pose unchanged
+    sim.set_state(qpos, sim.data.qvel.copy())
+    further = hopper_pixels(env.render())
+    env.close()
+    assert at_start > 500 and further > 0.8 * at_start, (at_start, further)
