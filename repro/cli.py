@@ -180,8 +180,8 @@ def cmd_report(args: ReportArgs) -> int:
 
         copied = copy_run_logs(plan, args.copy_logs, args.copy_checkpoints)
         n_pt = sum(p.endswith(".pt") for p in copied)
-        print(f"copied {len(copied) - n_pt} log files" + f" and {n_pt} checkpoints" * args.copy_checkpoints
-              + f" to {os.path.join(args.copy_logs, args.scale)}")  # fmt: skip
+        checkpoints = f" and {n_pt} checkpoints" if args.copy_checkpoints else ""
+        print(f"copied {len(copied) - n_pt} log files{checkpoints} to {os.path.join(args.copy_logs, args.scale)}")
     return 0
 
 

@@ -663,10 +663,11 @@ def copy_run_logs(plan: Plan, dest: str, checkpoints: bool = False) -> list[str]
     git (kilobytes a run). An unfinished run's copy without a checkpoint has nothing to say how far it got: the
     report counts its logged iterations instead.
 
-    With ``checkpoints``, <dest> also holds the checkpoints the study needs to go on (``carried_checkpoints``;
-    7 MB each at the cpu-paper scale), and a finetuning run's is removed from <dest> once the run has finished, so
-    that copying <dest>/<scale> back into an empty runs folder resumes the study where it was. That is how a study
-    spans sessions on machines that keep only what git holds (docs/results.md, after the study's commands)."""
+    With ``checkpoints``, <dest> also holds the checkpoints the study needs to go on (``carried_checkpoints``; at
+    the cpu-paper scale 7 MB a DT's, 28-43 MB a run's that holds a replay), and a finetuning run's is removed from
+    <dest> once the run has finished, so that copying <dest>/<scale> back into an empty runs folder resumes the
+    study where it was. That is how a study spans sessions on machines that keep only what git holds
+    (docs/results.md, after the study's commands)."""
     pairs = [(run, os.path.join(dest, plan.scale_name, run.key)) for run in plan.runs
              if os.path.exists(os.path.join(run.run_dir, "metrics.jsonl"))]  # fmt: skip
     if any(os.path.abspath(run.run_dir) == os.path.abspath(to) for run, to in pairs):
