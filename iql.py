@@ -66,6 +66,8 @@ from common.replay import (
     hindsight_relabel,
     prepare_offline,
     push_fifo,
+    replay_for_checkpoint,
+    replay_from_checkpoint,
     replay_row,
     seed_replay,
 )
@@ -554,7 +556,10 @@ if __name__ == "__main__":
     start_iter, ck = run.start(rng, device)
     if ck is not None:
         load_nets(nets, ck, args)
-        replay = ck["replay"]
+        try:  # the offline trajectories come from this start's dataset (common/replay.py)
+            replay = replay_from_checkpoint(ck["replay"], offline)
+        except UserError as e:
+            sys.exit(f"error: {e}")
         env_steps, n_episodes, n_updates = ck["env_steps"], ck["n_episodes"], ck["n_updates"]
 
     def save(iteration: int) -> None:  # after critic pretraining (iteration 0), then on the loop's schedule
@@ -562,7 +567,8 @@ if __name__ == "__main__":
             iteration, model, state_mean=state_mean, state_std=state_std, rtg_scale=args.rtg_scale,
             eval_rtg=args.eval_rtg, eval_context=args.eval_context, dataset=args.env_id,
             dataset_source=args.dataset_source, pretrained_from=ckpt_file, env_steps=env_steps,
-            n_episodes=n_episodes, n_updates=n_updates, **nets_state(nets), replay=replay,
+            n_episodes=n_episodes, n_updates=n_updates, **nets_state(nets),
+            replay=replay_for_checkpoint(replay, offline),  # the offline trajectories by index
         )  # fmt: skip
 
     def run_eval() -> dict:  # the mean-action score's eval/* row; a non-finite return stops the run

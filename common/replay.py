@@ -23,6 +23,7 @@ import torch
 
 from common.datasets import returns_to_go
 from common.episodes import Episodes
+from common.runs import UserError
 
 ROLLOUT_SEED_STRIDE = 1_000_003
 """a run's rollout reset seeds are seed * this + the episodes so far: consecutive, and apart from other seeds'"""
@@ -142,6 +143,43 @@ def push_fifo(replay: list[dict], new: list[dict], replay_size: int) -> list[dic
     """Append new trajectories and keep the newest ``replay_size``: the set of online-dt's ``add_new_trajs``,
     which overwrites the oldest in place (a ring), kept here in age order."""
     return (replay + new)[-replay_size:]
+
+
+def replay_for_checkpoint(replay: list[dict], offline: list[dict]) -> list[dict]:
+    """The replay as a checkpoint keeps it: an offline trajectory as its place in ``offline``, an online one whole.
+
+    The offline trajectories are most of a seeded replay and the run reads them again from its dataset at every
+    start, so a checkpoint need not hold their arrays: on the SAC Hopper data (336 trajectories, 100,000 steps,
+    about 200 bytes a step) they were 31 of an ODT+TD3 checkpoint's 43 MB, written every iteration. Written by
+    hand: torch.save's pickle shares objects within one file, not with a dataset on disk.
+    ``replay_from_checkpoint`` puts back the very objects, so a resumed run is bitwise.
+    """
+    place = {id(t): i for i, t in enumerate(offline)}
+    return [{"offline": place[id(t)], **_fingerprint(t)} if id(t) in place else t for t in replay]
+
+
+def _fingerprint(trajectory: dict) -> dict:
+    """What a reference checks of the trajectory it stands for: its length and its return (as prepared)."""
+    return {"steps": len(trajectory["rewards"]), "return": float(np.sum(trajectory["rewards"], dtype=np.float64))}
+
+
+def replay_from_checkpoint(saved: list[dict], offline: list[dict]) -> list[dict]:
+    """Undo ``replay_for_checkpoint`` with this start's ``offline`` (prepared as the saving run's was).
+
+    A checkpoint from before it (every trajectory whole) comes back as it is. A reference that ``offline`` cannot
+    satisfy (the dataset file changed since: another count, length or return) is a UserError, not another replay.
+    """
+    replay = []
+    for t in saved:
+        if "offline" in t:
+            i, steps = t["offline"], t["steps"]
+            if not (0 <= i < len(offline) and _fingerprint(offline[i]) == {"steps": steps, "return": t["return"]}):
+                raise UserError(f"the checkpoint's replay holds offline trajectory {i} ({steps} steps), which the "
+                                f"dataset read now ({len(offline)} trajectories) does not have: the dataset file "
+                                "changed since the run started")  # fmt: skip
+            t = offline[i]
+        replay.append(t)
+    return replay
 
 
 def flatten_replay(trajectories: list[dict], state_mean, state_std,

@@ -664,7 +664,7 @@ def copy_run_logs(plan: Plan, dest: str, checkpoints: bool = False) -> list[str]
     report counts its logged iterations instead.
 
     With ``checkpoints``, <dest> also holds the checkpoints the study needs to go on (``carried_checkpoints``; at
-    the cpu-paper scale 7 MB a DT's, 28-43 MB a run's that holds a replay), and a finetuning run's is removed from
+    the cpu-paper scale 7 MB a DT's, 12-43 MB a run's that holds a replay), and a finetuning run's is removed from
     <dest> once the run has finished, so that copying <dest>/<scale> back into an empty runs folder resumes the
     study where it was. That is how a study spans sessions on machines that keep only what git holds
     (docs/results.md, after the study's commands)."""

@@ -30,6 +30,7 @@ from common.model import (
     policy_on_windows,
     tanh_gaussian_mean_action,
 )
+from common.runs import UserError
 from common.state import BatchEnv
 from common.td3 import TwinCritic, polyak_update, td3_target
 
@@ -395,8 +396,38 @@ def test_q_grpo_dt_keeps_grpo_dts_group_advantage_active_sampling_and_fifo():
 def test_the_baselines_use_the_one_replay():
     """ODT+TD3 and IQL call common/replay.py's pieces themselves (no copy left to drift)."""
     for name in ("collect_iteration", "prepare_offline", "hindsight_relabel", "seed_replay", "push_fifo",
-                 "flatten_replay", "replay_row"):  # fmt: skip
+                 "flatten_replay", "replay_row", "replay_for_checkpoint", "replay_from_checkpoint"):  # fmt: skip
         assert getattr(odt_td3, name) is getattr(iql, name) is getattr(replay, name), name
+
+
+def test_a_checkpoint_keeps_the_replays_offline_trajectories_by_index_and_gets_the_same_objects_back(tmp_path):
+    rng = np.random.default_rng(0)
+
+    def trajectory(n, reward):
+        return {"observations": rng.normal(size=(n, 11)).astype(np.float32), "rewards": np.full(n, reward, np.float32)}
+
+    offline = [trajectory(n, r) for n, r in ((400, 1.0), (300, 3.0), (500, 2.0))]
+    online = trajectory(200, 5.0)
+    live = replay.push_fifo(replay.seed_replay(offline, 3), [online], 3)  # the worst offline one has left
+    assert [len(t["rewards"]) for t in live] == [300, 500, 200]  # returns 900, 1000; the online one
+    saved = replay.replay_for_checkpoint(live, offline)
+    assert (
+        saved[:2] == [{"offline": 1, "steps": 300, "return": 900.0}, {"offline": 2, "steps": 500, "return": 1000.0}]
+        and saved[2] is online
+    )
+    torch.save(saved, tmp_path / "packed.pt")
+    torch.save(live, tmp_path / "whole.pt")
+    packed, whole = (tmp_path / "packed.pt").stat().st_size, (tmp_path / "whole.pt").stat().st_size
+    assert packed < 20_000 < 40_000 < whole  # the online trajectory's 200 x 12 floats, not the offline 800 x 12
+    back = replay.replay_from_checkpoint(torch.load(tmp_path / "packed.pt", weights_only=False), offline)
+    assert back[0] is offline[1] and back[1] is offline[2]  # this start's own objects: saved again by index
+    assert np.array_equal(back[2]["observations"], online["observations"])
+    # a checkpoint written before (every trajectory whole) comes back as it was
+    assert all(a is b for a, b in zip(replay.replay_from_checkpoint(live, offline), live))
+    # a dataset file that changed since the run started is one line, not another replay
+    for changed in (offline[:2], [offline[0], offline[1], trajectory(499, 2.0)], [*offline[:2], trajectory(500, 2.5)]):
+        with pytest.raises(UserError, match="the dataset file changed since the run started"):
+            replay.replay_from_checkpoint(saved, changed)
 
 
 def test_hindsight_relabel_and_next_observations_by_hand():

@@ -358,8 +358,12 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path,
     # gradient is kept out of the policy's clip, so nothing depends on what a fresh process lacks)
     untimed = [[{k: v for k, v in r.items() if not k.startswith("time/")} for r in rows] for rows in (full, resumed)]
     assert untimed[1] == untimed[0]
-    final = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)["model_state"]
-    assert all(torch.equal(final[k], ck["model_state"][k]) for k in final)
+    end = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)
+    assert all(torch.equal(end["model_state"][k], ck["model_state"][k]) for k in end["model_state"])
+    # the resumed run read its offline trajectories from the dataset: its checkpoint keeps them by index
+    assert end["replay"][0].keys() == {"offline", "steps", "return"}
+    assert "observations" in end["replay"][-1]  # the newest: online, whole
+    helpers.assert_same(end["replay"], ck["replay"], "replay")
     # a diverging critic (lr 1e30: its loss overflows) stops the run with one line; the last good checkpoint stays
     bad = run_script([*pre, "--iterations", "4", "--resume", "--critic-lr", "1e30"], tmp_path / "part", cache,
                      ok=False)  # fmt: skip

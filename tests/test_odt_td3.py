@@ -424,6 +424,31 @@ def test_odt_td3_end_to_end_and_resume_gives_the_same_numbers(tmp_path, cache):
     ends = [torch.load(d / "checkpoint.pt", weights_only=False) for d in (tmp_path / "full", tmp_path / "part")]
     for key in ("model_state", "critic_state", "critic_target_state", "target_model_state", "optimizer"):
         helpers.assert_same(ends[1][key], ends[0][key], key)
+    # the resumed run read its offline trajectories from the dataset: its checkpoint keeps them by index
+    saved = ends[1]["replay"]
+    assert saved[0].keys() == {"offline", "steps", "return"} and "observations" in saved[-1]  # newest: online, whole
+    helpers.assert_same(saved, ends[0]["replay"], "replay")
+
+
+def test_a_resume_on_a_dataset_file_that_changed_is_one_line_and_keeps_the_checkpoint(tmp_path, cache):
+    """The checkpoint keeps the replay's offline trajectories by index: other data under the same path must not
+    silently become another replay."""
+    data = tmp_path / "hopper.hdf5"
+
+    def write(seed):
+        cmd = [sys.executable, "-m", "common.datasets", "--env-id", "hopper-random-v2", "--n-steps", "2000",
+               "--seed", str(seed), "--out", str(data)]  # fmt: skip
+        ok(subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True))
+
+    write(1)
+    run_script(["--iterations", "1", "--save-every", "1", "--dataset-path", str(data)], tmp_path / "run", cache)
+    before = (tmp_path / "run" / "checkpoint.pt").read_bytes()
+    write(2)  # the same file name, other episodes
+    flags = [*TINY, "--run-dir", str(tmp_path / "run"), "--iterations", "2", "--dataset-path", str(data), "--resume"]
+    refused = helpers.run_script("odt_td3.py", flags, script_env(cache))
+    assert refused.returncode != 0 and "Traceback" not in refused.stderr
+    assert refused.stderr.strip().splitlines()[-1].endswith("the dataset file changed since the run started")
+    assert (tmp_path / "run" / "checkpoint.pt").read_bytes() == before
 
 
 def test_odt_mode_finetunes_a_pretrain_dt_checkpoint(tiny_checkpoint, tmp_path, cache):
