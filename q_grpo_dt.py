@@ -65,6 +65,7 @@ from common.model import (
 )
 from common.presets import GRPO_DT, N_FULL, ODT_TD3
 from common.pretrain_cache import pretrained_checkpoint
+from common.replay import replay_for_checkpoint, replay_from_checkpoint
 from common.runs import (
     Run,
     UserError,
@@ -893,6 +894,7 @@ if __name__ == "__main__":
     # the critic's FIFO of transitions, in trajectories, seeded with the best offline ones (ODT+TD3's replay)
     records = offline_records(offline, state_mean, state_std, args.rtg_scale, spec.family)
     critic_replay = seed_critic_replay(records, args.critic_replay_size)
+    seeded = list(critic_replay)  # what a checkpoint's critic replay names by index instead of holding (replay.py)
     offline_flat = flatten_records(records)  # the critic's pretraining data
     del offline, records
     replay: list[dict] = []  # FIFO of full online trajectories (the GRPO side's points)
@@ -903,7 +905,11 @@ if __name__ == "__main__":
     start_iter, ck = run.start(rng, device)
     if ck is not None:
         load_nets(nets, ck, args)
-        replay, sub_buffer, critic_replay = ck["replay"], ck["sub_buffer"], ck["critic_replay"]
+        replay, sub_buffer = ck["replay"], ck["sub_buffer"]
+        try:  # its offline trajectories come from this start's dataset
+            critic_replay = replay_from_checkpoint(ck["critic_replay"], seeded)
+        except UserError as e:
+            sys.exit(f"error: {e}")
         env_steps, n_policy_updates, n_critic_updates = ck["env_steps"], ck["n_policy_updates"], ck["n_critic_updates"]
 
     if start_iter == 0:  # row 0: the pretrained policy's score, the critic pretrained on the offline data
@@ -989,7 +995,7 @@ if __name__ == "__main__":
                 eval_rtg=args.g_online, eval_context=args.c_online, dataset=args.env_id,
                 dataset_source=pre.get("dataset_source"), pretrained_from=ckpt_file, env_steps=env_steps,
                 n_policy_updates=n_policy_updates, n_critic_updates=n_critic_updates, **nets_state(nets),
-                replay=replay, sub_buffer=sub_buffer, critic_replay=critic_replay,
+                replay=replay, sub_buffer=sub_buffer, critic_replay=replay_for_checkpoint(critic_replay, seeded),
             )  # fmt: skip
     print(f"checkpoint: {run.checkpoint}")
     if args.capture_video:

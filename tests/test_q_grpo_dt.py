@@ -535,6 +535,9 @@ def test_end_to_end_and_resume_gives_the_same_numbers(tiny_checkpoint, tmp_path)
         }
     ck = [torch.load(tmp_path / d / "checkpoint.pt", map_location="cpu", weights_only=False) for d in ("full", "part")]
     same_values({k: v for k, v in ck[0].items() if k != "args"}, {k: v for k, v in ck[1].items() if k != "args"})
+    # the critic replay's offline trajectories are in it by index (the resumed run read them from the data again)
+    saved = ck[1]["critic_replay"]
+    assert saved[0].keys() == {"offline", "steps", "return"} and "states" in saved[-1]  # the newest: online, whole
 
 
 def test_a_checkpoint_whose_pretraining_file_is_gone_is_said_and_the_critic_reads_the_stand_in(tiny_checkpoint,
