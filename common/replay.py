@@ -166,9 +166,11 @@ def _fingerprint(trajectory: dict) -> dict:
 def replay_from_checkpoint(saved: list[dict], offline: list[dict]) -> list[dict]:
     """Undo ``replay_for_checkpoint`` with this start's ``offline`` (prepared as the saving run's was).
 
-    A checkpoint from before it (every trajectory whole) comes back as it is. A reference that ``offline`` cannot
-    satisfy (the dataset file changed since: another count, length or return) is a UserError, not another replay.
+    A reference that ``offline`` cannot satisfy (the dataset file changed since: another count, length or return)
+    is a UserError, not another replay. A checkpoint from before it holds every trajectory whole: one equal to an
+    offline trajectory, array by array, comes back as that trajectory, so the run's next checkpoint is small too.
     """
+    twins = {np.asarray(t["rewards"]).tobytes(): t for t in offline}  # candidates by their rewards, then compared
     replay = []
     for t in saved:
         if "offline" in t:
@@ -178,8 +180,15 @@ def replay_from_checkpoint(saved: list[dict], offline: list[dict]) -> list[dict]
                                 f"dataset read now ({len(offline)} trajectories) does not have: the dataset file "
                                 "changed since the run started")  # fmt: skip
             t = offline[i]
+        elif (twin := twins.get(np.asarray(t["rewards"]).tobytes())) is not None and _same(twin, t):
+            t = twin
         replay.append(t)
     return replay
+
+
+def _same(a: dict, b: dict) -> bool:
+    """Two trajectories with the same keys and equal values, array by array."""
+    return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
 def flatten_replay(trajectories: list[dict], state_mean, state_std,

@@ -422,8 +422,13 @@ def test_a_checkpoint_keeps_the_replays_offline_trajectories_by_index_and_gets_t
     back = replay.replay_from_checkpoint(torch.load(tmp_path / "packed.pt", weights_only=False), offline)
     assert back[0] is offline[1] and back[1] is offline[2]  # this start's own objects: saved again by index
     assert np.array_equal(back[2]["observations"], online["observations"])
-    # a checkpoint written before (every trajectory whole) comes back as it was
-    assert all(a is b for a, b in zip(replay.replay_from_checkpoint(live, offline), live))
+    # a checkpoint written before holds every trajectory whole: the offline ones come back as this start's own
+    # objects (its next checkpoint is small), the online one as it was
+    old = torch.load(tmp_path / "whole.pt", weights_only=False)
+    back = replay.replay_from_checkpoint(old, offline)
+    assert back[0] is offline[1] and back[1] is offline[2] and back[2] is old[2]
+    old[1]["observations"][-1, 0] += 1.0  # one number away from offline[2]: not its twin
+    assert replay.replay_from_checkpoint(old, offline)[1] is old[1]
     # a dataset file that changed since the run started is one line, not another replay
     for changed in (offline[:2], [offline[0], offline[1], trajectory(499, 2.0)], [*offline[:2], trajectory(500, 2.5)]):
         with pytest.raises(UserError, match="the dataset file changed since the run started"):
