@@ -417,32 +417,52 @@ def curves_figure(panel_title: str, datasets: list[str], series: list[tuple[str,
     matplotlib.use("Agg")  # files only
     import matplotlib.pyplot as plt
 
+    fig = curves_axes(plt, panel_title, datasets, series, reference, metric, curve)
+    fig.savefig(out, dpi=110, bbox_inches="tight")  # "tight": the legends stand right of the panels
+    plt.close(fig)
+
+
+def curves_axes(plt, panel_title: str, datasets: list[str], series: list[tuple[str, list[dict]]],
+                reference: Optional[dict] = None, metric: str = METRIC, curve: str = "curve"):  # fmt: skip
+    """The figure ``curves_figure`` saves (a test reads its axes)."""
     fig, axes = plt.subplots(len(datasets), 3, figsize=(15, 3.4 * len(datasets)), squeeze=False)
     for row, dataset in enumerate(datasets):
         ax_it, ax_env, ax_min = axes[row]
+        env_max = 0.0  # the most env steps a curve of this row reaches
         for k, (label, by_dataset) in enumerate(series):  # one colour per method in every panel
             runs = [s for s in by_dataset.get(dataset, []) if s[curve]["y"]]
             if not runs:
                 continue
             x, x_env, x_min, mean, std = seed_band(runs, curve)
+            env_max = max(env_max, float(x_env.max()))
+            seeds = f"{len(runs)} seed" + ("s" if len(runs) > 1 else "")
             for ax, xs in ((ax_it, x), (ax_env, x_env), (ax_min, x_min)):
-                (line,) = ax.plot(xs, mean, label=f"{label} ({len(runs)} seeds)", color=f"C{k % 10}")
+                (line,) = ax.plot(xs, mean, label=f"{label} ({seeds})", color=f"C{k % 10}")
                 ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
         if reference and dataset in reference:
             for ax in (ax_it, ax_env, ax_min):
                 ax.axhline(reference[dataset], color="grey", linestyle="--", linewidth=1, label="DT (pretrained)")
+        # The methods' env steps differ by orders of magnitude at equal iterations (the study: GRPO-DT 13.6M in 100
+        # iterations, PPO-DT 0.35M, ODT 6k in 20): on a linear axis all but one curve stand on the left edge. Symlog
+        # keeps iteration 0 (0 steps) on the axis: linear below 1000 steps, logarithmic above.
+        if env_max > 1000:
+            ax_env.set_xscale("symlog", linthresh=1000)
+            # 0, then the decades from 1000: matplotlib's own ticks put 100 (linear part) on top of 0
+            ax_env.set_xticks([0.0] + [10.0**k for k in range(3, int(np.floor(np.log10(env_max))) + 1)])
+            ax_env.set_xlim(0, env_max * 1.3)  # the margin would otherwise reach into negative steps
         ax_it.set_xlabel("iteration")
-        ax_env.set_xlabel("environment steps")
+        ax_env.set_xlabel("environment steps (log scale above 1000)")
         ax_min.set_xlabel("online minutes on this machine (mean over seeds)")
         for ax in (ax_it, ax_env, ax_min):
             ax.set_title(dataset, fontsize=9)
             ax.set_ylabel(metric)
             ax.grid(alpha=0.3)
-        ax_it.legend(fontsize=7)
+        if ax_it.get_legend_handles_labels()[0]:  # right of the row, clear of the curves
+            ax_min.legend(*ax_it.get_legend_handles_labels(), fontsize=7, loc="center left",
+                          bbox_to_anchor=(1.02, 0.5))  # fmt: skip
     fig.suptitle(panel_title)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def seed_band(runs: list[dict], curve: str = "curve"):
@@ -583,7 +603,7 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
                 # the common protocol's score where the runs log it (the study), every run's own otherwise
                 protocol = any(r["protocol"] for _, by in series for runs in by.values() for r in runs)
                 curves_figure(
-                    f"{art.label} {panel.name}: {panel.title}",
+                    f"{art.label}, panel {panel.name}: {panel.title}",
                     datasets,
                     series,
                     png,

@@ -657,6 +657,44 @@ def test_seed_band_is_the_mean_and_std_over_seeds_at_common_iterations():
     np.testing.assert_allclose(std, [1.0, 2.0])
 
 
+def test_every_method_s_curve_spans_the_environment_steps_axis():
+    # At equal iterations the study's methods take env steps that differ by orders of magnitude (GRPO-DT 13.6M in
+    # 100 iterations, PPO-DT 0.35M, ODT 6k in 20): each curve must still cover a good part of that axis's width, or
+    # the equal-env-steps comparison cannot be read off the figure. On a linear axis PPO-DT's covers 3%, ODT's 0.05%;
+    # with symlog above 1000 steps ODT's covers a fifth.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from repro.report import curves_axes
+
+    def summary(n_iter, steps_per_iter):
+        it = list(range(n_iter + 1))
+        return {"curve": {"iteration": it, "y": [30.0 + i for i in it], "env_steps": [i * steps_per_iter for i in it],
+                          "minutes": [0.5 * i for i in it]}}  # fmt: skip
+
+    series = [("GRPO-DT", {"d": [summary(100, 135_000)]}), ("PPO-DT", {"d": [summary(100, 3500)]}),
+              ("ODT", {"d": [summary(20, 320)], "e": [summary(20, 320), summary(20, 330)]})]  # fmt: skip
+    fig = curves_axes(plt, "t", ["d", "e"], series, reference={"d": 29.7})
+    try:
+        ax_env = fig.axes[1]
+        fig.canvas.draw()
+        width = ax_env.get_window_extent().width
+        for line in ax_env.get_lines():
+            if line.get_label() == "DT (pretrained)":
+                continue
+            pixels = ax_env.transData.transform(np.c_[line.get_xdata(), line.get_ydata()])[:, 0]
+            assert (pixels.max() - pixels.min()) / width > 0.15, line.get_label()
+        assert 0 in ax_env.get_xlim() or ax_env.get_xlim()[0] <= 0  # iteration 0 (no steps yet) stays on it
+        legend = fig.axes[2].get_legend()  # one legend a row, the seeds counted in words
+        assert [t.get_text() for t in legend.get_texts()] == ["GRPO-DT (1 seed)", "PPO-DT (1 seed)", "ODT (1 seed)",
+                                                              "DT (pretrained)"]  # fmt: skip
+        assert [t.get_text() for t in fig.axes[5].get_legend().get_texts()] == ["ODT (2 seeds)"]
+    finally:
+        plt.close(fig)
+
+
 def test_plot_curves_is_a_thin_entry_point_onto_the_report(tmp_path):
     for seed, ys in ((1, [1.0, 2.0]), (2, [3.0, 4.0])):
         d = tmp_path / f"hopper-random-v2__grpo_dt__{seed}"
