@@ -404,26 +404,40 @@ def diagnostics_markdown(plan: Plan, cells: dict) -> str:
     return "\n".join(lines)
 
 
+def reference_dt(methods: Sequence[str]) -> str:
+    """The pretrained DT a panel's dashed line shows: the panel's own pretrain_dt.py method where it lists one
+    (README's DT in the study's readme panel, whose GRPO-DT runs start from it), the shared DT ("dt") otherwise."""
+    return next((m for m in methods if METHODS[m].script == "pretrain_dt.py"), "dt")
+
+
+def reference_name(method: str) -> str:
+    label = METHODS[method].label or method
+    return label if "pretrained" in label else f"{label} (pretrained)"
+
+
 def curves_figure(panel_title: str, datasets: list[str], series: list[tuple[str, list[dict]]], out: str,
-                  reference: Optional[dict] = None, metric: str = METRIC, curve: str = "curve") -> None:  # fmt: skip
+                  reference: Optional[dict] = None, metric: str = METRIC, curve: str = "curve",
+                  reference_label: str = "DT (pretrained)") -> None:  # fmt: skip
     """One row per dataset, score against iterations, env steps and online minutes: mean and a ±std band.
 
     series: (label, [run summaries, one per seed]) per dataset in ``datasets`` order, as a list of
     dicts {dataset: [...]} flattened by the caller. reference: {dataset: DT score}, a dashed line. ``curve``:
-    the summaries' curve to draw ("protocol_curve": the common protocol's score).
+    the summaries' curve to draw ("protocol_curve": the common protocol's score). reference_label: the dashed
+    line's name in the legend.
     """
     import matplotlib
 
     matplotlib.use("Agg")  # files only
     import matplotlib.pyplot as plt
 
-    fig = curves_axes(plt, panel_title, datasets, series, reference, metric, curve)
+    fig = curves_axes(plt, panel_title, datasets, series, reference, metric, curve, reference_label)
     fig.savefig(out, dpi=110, bbox_inches="tight")  # "tight": the legends stand right of the panels
     plt.close(fig)
 
 
 def curves_axes(plt, panel_title: str, datasets: list[str], series: list[tuple[str, list[dict]]],
-                reference: Optional[dict] = None, metric: str = METRIC, curve: str = "curve"):  # fmt: skip
+                reference: Optional[dict] = None, metric: str = METRIC, curve: str = "curve",
+                reference_label: str = "DT (pretrained)"):  # fmt: skip
     """The figure ``curves_figure`` saves (a test reads its axes)."""
     fig, axes = plt.subplots(len(datasets), 3, figsize=(15, 3.4 * len(datasets)), squeeze=False)
     for row, dataset in enumerate(datasets):
@@ -441,7 +455,7 @@ def curves_axes(plt, panel_title: str, datasets: list[str], series: list[tuple[s
                 ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
         if reference and dataset in reference:
             for ax in (ax_it, ax_env, ax_min):
-                ax.axhline(reference[dataset], color="grey", linestyle="--", linewidth=1, label="DT (pretrained)")
+                ax.axhline(reference[dataset], color="grey", linestyle="--", linewidth=1, label=reference_label)
         # The methods' env steps differ by orders of magnitude at equal iterations (the study: GRPO-DT 13.6M in 100
         # iterations, PPO-DT 0.35M, ODT 6k in 20): on a linear axis all but one curve stand on the left edge. Symlog
         # keeps iteration 0 (0 steps) on the axis: linear below 1000 steps, logarithmic above.
@@ -597,8 +611,9 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
                 series = [(METHODS[m].label or m, {d: [r for r in cells.get((d, m), []) if r["finished"]
                                                        and not r["curve"]["pretraining"]] for d in datasets})
                           for m in methods]  # fmt: skip
-                reference = {d: mean_std(s["final"] for s in cells.get((d, "dt"), []) if s["finished"])[0]
-                             for d in datasets if cells.get((d, "dt"))}  # fmt: skip
+                ref_dt = reference_dt(methods)
+                reference = {d: mean_std(s["final"] for s in cells.get((d, ref_dt), []) if s["finished"])[0]
+                             for d in datasets if cells.get((d, ref_dt))}  # fmt: skip
                 png = os.path.join(out_dir, f"{name}_{panel.name}.png")
                 # the common protocol's score where the runs log it (the study), every run's own otherwise
                 protocol = any(r["protocol"] for _, by in series for runs in by.values() for r in runs)
@@ -610,6 +625,7 @@ def write_report(plan: Plan, out_dir: str, embed: Sequence[str] = ()) -> list[st
                     reference,
                     PROTOCOL_METRIC if protocol else METRIC,
                     "protocol_curve" if protocol else "curve",
+                    reference_name(ref_dt),
                 )
                 written.append(png)
                 md += [f"![{panel.title}]({os.path.basename(png)})", ""]

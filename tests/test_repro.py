@@ -695,6 +695,17 @@ def test_every_method_s_curve_spans_the_environment_steps_axis():
         plt.close(fig)
 
 
+def test_a_panel_s_dashed_line_is_the_dt_its_runs_start_from():
+    # the study's readme panel finetunes README's 300-update DT (1.58), not the shared one (8.19 on the same data)
+    from repro.report import reference_dt, reference_name
+
+    panels = {p.name: p.methods for p in registry.ARTEFACTS["study-paper"].panels}
+    assert reference_dt(panels["readme"]) == "dt_readme" and reference_name("dt_readme") == "README's DT (pretrained)"
+    assert reference_dt(panels["main"]) == reference_dt(panels["controls"]) == "dt"
+    assert reference_name("dt") == "DT (pretrained)"
+    assert reference_name("dt_reinformer") == "Reinformer (pretrained)"
+
+
 def test_plot_curves_is_a_thin_entry_point_onto_the_report(tmp_path):
     for seed, ys in ((1, [1.0, 2.0]), (2, [3.0, 4.0])):
         d = tmp_path / f"hopper-random-v2__grpo_dt__{seed}"
