@@ -5,8 +5,9 @@ and returns plain picklable data. A run directory made by the runner holds, besi
 script writes (config.json, metrics.jsonl, checkpoint.pt):
 
 - ``repro.json``: the command the run belongs to, written before it starts, and ``finished`` with the
-  counters read from its last checkpoint once it has finished; ``wall_s``, the seconds of the attempts
-  that returned (an attempt killed with the runner is not counted: the report's wall time is a floor);
+  counters read from its last checkpoint once it has finished; ``wall_s``, the seconds of its attempts,
+  written every CLOCK_EVERY_S while one runs (an attempt killed with the runner, as a machine's shutdown kills
+  it, keeps all but its last CLOCK_EVERY_S);
   ``commits``, the git commit of the tree each attempt ran from (``+modified`` when tracked files differed from
   it), so that the report can say what code made the numbers;
 - ``repro.log``: the script's output, appended over restarts.
@@ -28,6 +29,9 @@ MARKER = "repro.json"
 LOG = "repro.log"
 # Counters a checkpoint may hold, by script: gradient updates of the policy and the iteration reached.
 UPDATE_KEYS = ("n_policy_updates", "n_updates", "update")
+# How often a running attempt's seconds are written to repro.json: only the end of a run used to write them, so
+# the study's runs, which a session's end kills and the next resumes, reported a tenth of their wall time.
+CLOCK_EVERY_S = 60.0
 
 
 @dataclass
@@ -130,10 +134,8 @@ def execute_run(run) -> Result:
         with open(log, "a") as f:
             f.write(f"\n# repro {time.strftime('%Y-%m-%d %H:%M:%S')} ({f'{state} {why}'.strip()}): {run.display()}\n")
             f.flush()
-            rc = subprocess.run(run.command(), cwd=run.repo, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+            rc = run_with_clock(run, env, f, float(previous.get("wall_s", 0.0)), t0)
         seconds = time.time() - t0
-        marker = read_marker(run.run_dir) or {}
-        write_marker(run.run_dir, {**marker, "wall_s": float(marker.get("wall_s", 0.0)) + seconds})  # over attempts
         if rc != 0:
             return Result(run.key, "failed", log, seconds, f"exit status {rc}", state == "partial")
         progress = checkpoint_progress(run.run_dir)
@@ -143,6 +145,30 @@ def execute_run(run) -> Result:
         return Result(run.key, "done", log, seconds, "", state == "partial")
     except Exception as e:  # a launcher must hear of every failure, whatever it is
         return Result(run.key, "failed", log, time.time() - t0, f"{type(e).__name__}: {e}")
+
+
+def run_with_clock(run, env: dict, log, wall_s: float, t0: float) -> int:
+    """Run ``run``'s command to its end, writing ``wall_s`` (the earlier attempts') plus this attempt's seconds
+    into repro.json every CLOCK_EVERY_S and at the end; returns its exit status.
+
+    The child is killed if the runner is interrupted here, as ``subprocess.run`` would do."""
+
+    def clock():
+        write_marker(run.run_dir, {**(read_marker(run.run_dir) or {}), "wall_s": wall_s + time.time() - t0})
+
+    with subprocess.Popen(run.command(), cwd=run.repo, env=env, stdout=log, stderr=subprocess.STDOUT) as process:
+        try:
+            while True:
+                try:
+                    rc = process.wait(timeout=CLOCK_EVERY_S)
+                    break
+                except subprocess.TimeoutExpired:
+                    clock()
+        except BaseException:
+            process.kill()
+            raise
+    clock()
+    return rc
 
 
 def tree_commit(repo: str) -> str:

@@ -117,7 +117,7 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
         "iteration": progress.get("iteration", curve["iteration"][-1]),
         "final": final,
         "start": None if curve["pretraining"] or curve["iteration"][0] != 0 else curve["y"][0],
-        "wall_s": marker.get("wall_s"),
+        "wall_s": wall_seconds(marker, rows),
         "diag": diag,
         "best": max(online) if not bad else float("nan"),
         "env_steps": float(curve["env_steps"][-1]),
@@ -126,6 +126,16 @@ def summarize_run(run_dir: str, metric: str = METRIC) -> Optional[dict]:
         "nonfinite": bad,
         "dataset_source": config.get("dataset_source", ""),
     }
+
+
+def wall_seconds(marker: dict, rows: list[dict]) -> Optional[float]:
+    """A run's wall time: the runner's clock (repro.json), or the run's own logged seconds (every time/* metric
+    of every row) where those are more. Before the runner wrote its clock while an attempt ran, an attempt killed
+    by a machine's shutdown recorded none of its time, and a run resumed over several sessions showed only its
+    last attempt's minutes (the study's IQL seed: 17.6 of its 166 online minutes)."""
+    logged = sum(v for row in rows for k, v in row.items() if k.startswith("time/"))
+    clock = marker.get("wall_s")
+    return None if clock is None and not logged else max(clock or 0.0, logged)
 
 
 def scores(curve: dict) -> dict:

@@ -35,7 +35,7 @@ from repro.plan import (
     parse_flags,
     script_fields,
 )
-from repro.report import copy_run_logs, portable, seed_band, write_report
+from repro.report import copy_run_logs, portable, seed_band, summarize_run, write_report
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
@@ -373,6 +373,7 @@ def run_tiny8_and_kill(tiny, runs_dir):
     driver.write_text(
         "import sys\nsys.path.insert(0, sys.argv[1])\nimport tests.test_repro as t, repro.registry as r\n"
         "r.SCALES['tiny8'] = t.TINY8\nr.ARTEFACTS['tiny'] = t.TINY_ART\n"
+        "import repro.execute as e\ne.CLOCK_EVERY_S = 0.2\n"  # the attempt's seconds, written 5 times a second
         "from repro.cli import main\nsys.exit(main(sys.argv[2:]))\n"
     )
     plan = build_plan("tiny", "tiny8", ["hopper-random-v2"], runs_dir=runs_dir)
@@ -390,9 +391,15 @@ def run_tiny8_and_kill(tiny, runs_dir):
 
 
 def test_a_run_killed_in_the_middle_resumes(tiny):
+    started = time.time()
     grpo = run_tiny8_and_kill(tiny, str(tiny / "runs"))
     killed_at = last_row(grpo.run_dir)["iteration"]
     assert 2 <= killed_at < 8
+    # the killed attempt's seconds are on disk, though it never returned: at least from its config.json to its last
+    # checkpoint, less a clock tick (0.2 s here; 1 s allowed for a loaded machine), at most the whole study's time
+    mtime = lambda name: os.path.getmtime(os.path.join(grpo.run_dir, name))  # noqa: E731
+    killed_wall = read_marker(grpo.run_dir)["wall_s"]
+    assert max(0.0, mtime("checkpoint.pt") - mtime("config.json") - 1.0) < killed_wall < time.time() - started
     result = execute_run(grpo)
     assert result.status == "done" and result.resumed
     log = open(result.log).read()
@@ -403,8 +410,8 @@ def test_a_run_killed_in_the_middle_resumes(tiny):
     marker = read_marker(grpo.run_dir)
     assert marker["finished"]
     assert marker["commits"] == [tree_commit(REPO)]  # both attempts ran from this tree: one commit recorded
-    # wall time sums the attempts that returned: the killed one never did, so only the resumed one counts
-    assert marker["wall_s"] == result.seconds > 0
+    # wall time sums the attempts: the killed one's recorded seconds and the resumed one's
+    assert marker["wall_s"] == pytest.approx(killed_wall + result.seconds, abs=0.05)
 
 
 def tiny_dt_run(tiny):
@@ -478,6 +485,21 @@ def fake_run(run, finals, env_step=100, updates=8, finished=True, wall_s=None, e
         json.dump({"identity": run.identity, "finished": finished, "iteration": len(finals) - 1,
                    "updates": updates, **({"wall_s": wall_s} if wall_s is not None else {}),
                    **({"commits": commits} if commits else {})}, f)  # fmt: skip
+
+
+def test_a_run_s_wall_time_is_not_less_than_the_seconds_it_logged(tmp_path):
+    # a run resumed over sessions whose killed attempts never reported to the runner: its repro.json holds the last
+    # attempt's 60 s, its metrics 4 iterations of 150 s (updates 100 s, evaluations 50 s): 10 minutes, not 1
+    plan = build_plan("results", "paper", ["hopper-random-v2"], ["grpo_dt"], 2, str(tmp_path / "runs"),
+                      check_tree=False)  # fmt: skip
+    runs = {r.seed: r for r in plan.runs if r.method == "grpo_dt"}
+    times = lambda i: {"time/updates": 100.0, "time/eval": 50.0}  # noqa: E731
+    fake_run(runs[1], [2.0, 5.0, 6.0, 7.0, 8.0], wall_s=60.0, extra=times)
+    fake_run(runs[2], [2.0, 5.0, 6.0, 7.0, 8.0], wall_s=900.0, extra=times)  # the runner's clock, when it is more
+    assert [summarize_run(runs[s].run_dir)["wall_s"] for s in (1, 2)] == [600.0, 900.0]
+    (md_path,) = write_report(plan, str(tmp_path / "out"))
+    row = next(line for line in open(md_path).read().splitlines() if "| GRPO-DT |" in line)
+    assert "| 12.5 ± 2.5 |" in row
 
 
 def test_report_builds_the_table_and_figures_from_run_dirs(tmp_path):
