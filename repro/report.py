@@ -227,11 +227,16 @@ def table_markdown(plan: Plan, cells: dict) -> str:
 
 def summary_markdown(plan: Plan, cells: dict) -> str:
     """The compact view README shows: one row per method, one column per dataset, "start → final (best)" as means
-    over finished seeds, the final's ± std over seeds, and the seed count wherever it is short of the plan's."""
+    over finished seeds, the final's ± std over seeds, and the seed count wherever it is short of the plan's. Where
+    the plan's runs log the common protocol (the study), every cell is its score (``common_scores``): README states
+    one protocol, and the methods' native evaluations differ in context (GRPO-DT's c_online 1 against the baselines'
+    5), so a native summary would rank protocols as much as methods. A run without it is marked "(native)"."""
     datasets = list(dict.fromkeys(d for _, ds, _ in plan.panels for d in ds))
     methods = list(dict.fromkeys(m for _, _, ms in plan.panels for m in ms))
     planned = Counter((r.dataset, r.method) for r in plan.runs)
-    lines = ["| method | " + " | ".join(f"{d}: start → final (best)" for d in datasets) + " |",
+    common = any(s["finished"] and s["protocol"] for runs in cells.values() for s in runs)
+    protocol = ", common protocol" if common else ""
+    lines = ["| method | " + " | ".join(f"{d}{protocol}: start → final (best)" for d in datasets) + " |",
              "|---|" + "---|" * len(datasets)]  # fmt: skip
     for method in methods:
         row = []
@@ -240,19 +245,33 @@ def summary_markdown(plan: Plan, cells: dict) -> str:
             if not done:
                 row.append("-")
                 continue
-            final = fmt(*mean_std(s["final"] for s in done))
-            start, best = mean_std(s["start"] for s in done)[0], mean_std(s["best"] for s in done)[0]
+            picked = [common_scores(s) if common else None for s in done]
+            native = any(p is None for p in picked) and common
+            picked = [p or {"start": s["start"], "final": s["final"], "best": s["best"]} for p, s in zip(picked, done)]
+            final = fmt(*mean_std(p["final"] for p in picked))
+            start, best = mean_std(p["start"] for p in picked)[0], mean_std(p["best"] for p in picked)[0]
             if any(s["nonfinite"] for s in done):
                 cell = "non-finite"
             elif math.isnan(start):  # a pretraining: no iteration 0, its score is the checkpoint's
                 cell = f"{final} (pretrained)"
             else:
-                cell = f"{start:.2f} → {final} ({best:.2f})"
+                cell = f"{start:.2f} → {final} ({best:.2f})" + (" (native)" if native else "")
             if len(done) < planned[(dataset, method)]:
                 cell += f", {len(done)} of {planned[(dataset, method)]} seeds"
             row.append(cell)
         lines.append(f"| {METHODS[method].label or method} | " + " | ".join(row) + " |")
     return "\n".join(lines)
+
+
+def common_scores(s: dict) -> Optional[dict]:
+    """A finished run's start / final / best under the common protocol (its eval/protocol_score); a pretraining
+    logs none, and its own evaluation is at the protocol's context and target, so its own scores stand in; None for
+    a finetuning run that does not log it."""
+    if s["protocol"]:
+        return s["protocol"]
+    if s["curve"]["pretraining"]:
+        return {"start": None, "final": s["final"], "best": s["best"]}
+    return None
 
 
 def plan_cells(plan: Plan, cells: dict):
@@ -276,11 +295,8 @@ def protocol_markdown(plan: Plan, cells: dict) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for dataset, method, done in plan_cells(plan, cells):
-        common = [s["protocol"] for s in done if s["protocol"]]
+        common = [c for c in map(common_scores, done) if c]
         sampled = [s["stochastic"]["final"] for s in done if s["stochastic"]]
-        if not common:  # a pretraining logs its own evaluation at the protocol's context and target
-            common = [{"start": None, "final": s["final"], "best": s["best"]}
-                      for s in done if s["curve"]["pretraining"]]  # fmt: skip
         native_start = mean_std(s["start"] for s in done)[0]
         native = fmt(*mean_std(s["final"] for s in done))
         cols = (dataset, METHODS[method].label or method, fmt(*mean_std(c["start"] for c in common)),

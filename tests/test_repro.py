@@ -35,7 +35,7 @@ from repro.plan import (
     parse_flags,
     script_fields,
 )
-from repro.report import copy_run_logs, portable, seed_band, summarize_run, write_report
+from repro.report import collect, copy_run_logs, portable, seed_band, summarize_run, summary_markdown, write_report
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
@@ -568,6 +568,10 @@ def test_report_scores_every_method_under_the_common_protocol_at_equal_budgets_a
     assert row("at equal env steps", "GRPO-DT") == ["80.00 (400)", "80.00 (4 min)", "-"]
     assert row("at equal env steps", "PPO-DT") == ["10.00 (400)", "30.00 (4 min)", "-"]
     assert row("common: start → final", "GRPO-DT") == ["1", "1.00 → 46.67", "2.00 → 20.00", "4", "400", "4.0"]
+    # README's summary states one protocol: the common scores, not the native 2.00 -> 20.00 (50.00)
+    summary = summary_markdown(plan, collect(plan)[0])
+    assert "hopper-random-v2, common protocol: start → final (best)" in summary.splitlines()[0]
+    assert "| GRPO-DT | 1.00 → 46.67 (80.00) |" in summary and "| PPO-DT | 4.00 → 20.00 (30.00) |" in summary
 
 
 def test_report_fills_its_blocks_in_a_markdown_file_and_nothing_else(tmp_path):
