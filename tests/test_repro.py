@@ -368,7 +368,7 @@ def test_local_launcher_runs_a_grid_skips_it_again_and_reports_a_failure(tiny):
 
 def run_tiny8_and_kill(tiny, runs_dir):
     """Start `repro run` on the tiny8 plan (a DT, then GRPO-DT for 8 iterations) and kill the runner and its script
-    once GRPO-DT has saved iteration 2 or later, as a lost node or Ctrl-C would; returns GRPO-DT's Run."""
+    once GRPO-DT's checkpoint holds iteration 2 or later, as a lost node or Ctrl-C would; returns GRPO-DT's Run."""
     driver = tiny / "driver.py"
     driver.write_text(
         "import sys\nsys.path.insert(0, sys.argv[1])\nimport tests.test_repro as t, repro.registry as r\n"
@@ -382,8 +382,15 @@ def run_tiny8_and_kill(tiny, runs_dir):
     proc = subprocess.Popen([sys.executable, str(driver), REPO, "run", "tiny", *flags], cwd=REPO,
                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     ckpt = os.path.join(grpo.run_dir, "checkpoint.pt")
+
+    def saved_iteration():
+        # the checkpoint's own iteration, not metrics.jsonl's last row: the script logs an iteration's row before
+        # it saves that iteration, so a kill between the two (a slow CI machine) left the checkpoint one behind.
+        # save_checkpoint writes by os.replace, so a file that exists is whole.
+        return torch.load(ckpt, weights_only=False)["iteration"] if os.path.exists(ckpt) else -1
+
     deadline = time.time() + 240
-    while time.time() < deadline and not (os.path.exists(ckpt) and last_row(grpo.run_dir)["iteration"] >= 2):
+    while time.time() < deadline and saved_iteration() < 2:
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
