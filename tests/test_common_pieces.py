@@ -5,6 +5,8 @@ choice: the script reads without opening common/) is held equal to its twin.
 """
 
 import copy
+import os
+import tempfile
 
 import numpy as np
 import pytest
@@ -232,6 +234,20 @@ def test_transform_reward_per_family_keeps_the_dtype():
     # the scripts: ODT+TD3 transforms float32 rewards (as its data are), Q-guided GRPO-DT the rewards as given
     np.testing.assert_array_equal(odt_td3.reward_transform(np.float64(r), "hammer-human-v1"), r / np.float32(1000))
     assert q_grpo_dt.transform_reward is transform_reward
+
+
+def test_antmaze_leaves_no_maze_xml_in_the_temp_dir_and_still_resets_and_steps(tmp_path, monkeypatch):
+    """Failed before: gymnasium-robotics 1.4.2 wrote $TMPDIR/ant_maze<time>.xml for each env made and never removed
+    it (525 files in /tmp after two test runs). The env still resets and steps once its file is gone."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where TemporaryDirectory() puts it
+    envs = [make_env("antmaze-umaze-v2") for _ in range(2)]
+    assert os.listdir(tmp_path) == []
+    first = [env.reset(seed=3)[0] for env in envs]
+    np.testing.assert_array_equal(first[0], first[1])
+    obs, *_ = envs[0].step(envs[0].action_space.sample() * 0)
+    assert obs.shape == (29,) and np.isfinite(obs).all() and not np.array_equal(obs, first[0])
+    for env in envs:
+        env.close()
 
 
 # ---- segment sampling ------------------------------------------------------------------------------------------

@@ -3,7 +3,9 @@
 import os
 import subprocess
 import sys
+import tempfile
 import warnings
+from unittest import mock
 
 import h5py
 import minari
@@ -213,9 +215,12 @@ def test_no_data_says_how_to_get_it(tmp_path):
 # Minari
 # ---------------------------------------------------------------------------------------------------------------------
 def make_minari_dataset(dataset_id, env_id, episodes):
-    with warnings.catch_warnings():
+    # Minari makes the env from its id; gymnasium-robotics 1.4.2's AntMaze leaves its maze XML in the temp dir
+    # (common.envs.make_env removes it for our own envs), so that file goes into a scratch folder removed here
+    with warnings.catch_warnings(), tempfile.TemporaryDirectory() as scratch:
         warnings.simplefilter("ignore")  # Minari's "no author / no description" and AntMaze-v4 deprecation
-        minari.create_dataset_from_buffers(dataset_id, [EpisodeBuffer(**e) for e in episodes], env=env_id)
+        with mock.patch.object(tempfile, "tempdir", scratch):
+            minari.create_dataset_from_buffers(dataset_id, [EpisodeBuffer(**e) for e in episodes], env=env_id)
 
 
 def test_minari_door(tmp_path):
