@@ -197,7 +197,8 @@ def make_env(name: str, render_mode: Optional[str] = None) -> gym.Env:
         # gymnasium-robotics 1.4.2 writes the maze's MJCF to $TMPDIR/ant_maze<time>.xml and never deletes it (one
         # file per env made: about 300 from one test run). MuJoCo has read it by now (MujocoEnv.__init__ parses it
         # once), so it goes here. Fixed upstream after 1.4.2 (Gymnasium-Robotics PR #308: a per-env temporary
-        # directory, removed on close, which a file already gone does not trouble).
+        # directory, removed on close, which a file already gone does not trouble; an env without the attribute
+        # has no file to remove).
         with contextlib.suppress(FileNotFoundError, AttributeError):
             os.remove(env.unwrapped.tmp_xml_file_path)
         box = gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float64)

@@ -244,7 +244,7 @@ def test_antmaze_leaves_no_maze_xml_in_the_temp_dir_and_still_resets_and_steps(t
     assert os.listdir(tmp_path) == []
     first = [env.reset(seed=3)[0] for env in envs]
     np.testing.assert_array_equal(first[0], first[1])
-    obs, *_ = envs[0].step(envs[0].action_space.sample() * 0)
+    obs, *_ = envs[0].step(np.zeros(envs[0].action_space.shape, np.float32))
     assert obs.shape == (29,) and np.isfinite(obs).all() and not np.array_equal(obs, first[0])
     for env in envs:
         env.close()
