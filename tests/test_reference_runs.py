@@ -16,6 +16,12 @@ AVX2 / AVX-512 ones it would pick by CPU, and 2 intra-op threads (MKL and ATen s
 reduction by thread count, and the split changes its rounding). Measured on this project's 2-core AMD
 EPYC (AVX2): unpinned, about 70 values per file differ from the pinned ones, so the pin does choose the
 kernels; pinned, commit a267163 gave the same files twice and the current tree gives them again.
+
+numpy dispatches by CPU too, and neither MKL's mode nor ATen's reaches it: on a 2-core AMD EPYC with AVX-512
+(2026-12-25) GRPO-DT's ``sub/reward_group_std`` and ``sub/advantage_abs_mean`` (a numpy std and mean over
+float64) came out one unit in the last place away from the references in two files, while every torch value
+was equal. ``NPY_DISABLE_CPU_FEATURES`` keeps numpy's loops at AVX2, the path the references were recorded on
+(an AVX2 machine runs it unchanged); with it the ten files are equal on that machine again.
 """
 
 import json
@@ -38,8 +44,6 @@ GRPO = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-reset-point
         "--delta-r", "0.0", "--iterations", "3", "--no-cuda"]  # fmt: skip
 PPO = ["--env-id", "hopper-random-v2", "--k-ppo", "2", "--n-batch", "4", "--c-train", "5", "--n-updates", "2",
        "--eval-episodes", "2", "--value-hidden", "16", "--c-online", "2", "--iterations", "3", "--no-cuda"]  # fmt: skip
-PINNED = {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default", "OMP_NUM_THREADS": "2"}
-"""The same kernels on every x86 CPU (see the module docstring); the references were recorded with these."""
 Q_GRPO = ["--env-id", "hopper-random-v2", "--n-traj-sample", "2", "--n-score-points", "2", "--group-size", "4",
           "--n-batch", "8", "--n-updates", "2", "--eval-episodes", "2", "--critic-steps", "5", "--critic-batch", "16",
           "--critic-hidden", "32", "--delta-r", "0.0", "--critic-pretrain-steps", "20", "--generated-steps", "2000",
@@ -55,7 +59,14 @@ IQL = ["--env-id", "hopper-random-v2", "--generated-steps", "2000", "--batch-siz
 PRETRAIN = ["--env-id", "hopper-random-v2", "--hidden-size", "16", "--n-layer", "1", "--n-head", "1", "--batch-size",
             "8", "--context", "4", "--generated-steps", "600", "--eval-every", "10", "--eval-episodes", "2",
             "--log-every", "5", "--warmup-steps", "5", "--num-updates", "20", "--no-cuda"]  # fmt: skip
-PINNED = {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default", "OMP_NUM_THREADS": "2"}
+PINNED = {
+    "MKL_CBWR": "COMPATIBLE",
+    "ATEN_CPU_CAPABILITY": "default",
+    "OMP_NUM_THREADS": "2",
+    # numpy's own loops (a std, a mean of float64 rewards) no further than AVX2: names of numpy 2.4, the pinned one;
+    # a name this CPU lacks is ignored
+    "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
+}
 """The same kernels on every x86 CPU (see the module docstring); the references were recorded with these."""
 # The tiny checkpoint was pretrained on generated hopper-random data (20000 steps, seed 1) and names that file;
 # q_grpo_dt.py's critic reads the file a checkpoint names when it exists (offline_dataset_path), else generates

@@ -216,7 +216,10 @@ def test_stored_contexts_hold_the_predicted_returns():
     for tr in trajs:
         w = {k: torch.as_tensor(v) for k, v in tr["windows"].items()}
         r_hat = model.predict_return(w["states"], w["actions"], w["rtg"], None, w["mask"])[:, -1].detach()
-        np.testing.assert_allclose(tr["windows"]["rtg"][:, -1, 0], r_hat.numpy(), rtol=1e-5, atol=1e-6)
+        # equal up to float32 rounding: the rollout predicted these in batches of another shape, and a CPU's SIMD
+        # kernels round a product by its shape (1.3e-6 apart on an AVX-512 EPYC, for values of order 1); the
+        # alternative below, g_online less the rewards, is 2.7 or more away (measured)
+        np.testing.assert_allclose(tr["windows"]["rtg"][:, -1, 0], r_hat.numpy(), rtol=1e-5, atol=1e-5)
         assert not np.allclose(tr["windows"]["rtg"][:, -1, 0], tr["rtg"] * 1e-3)
     # members of a group start from the reset point's context, its stored R_hat values included
     first = rec["windows"][0]
